@@ -1,0 +1,1 @@
+"""Training samples from drive logs: `sddt data build`, the shards and the loader."""

@@ -1,0 +1,1 @@
+"""The drive-log format (MCAP + JSON + jsonschema): topics, writer, reader, checks."""

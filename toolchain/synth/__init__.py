@@ -1,0 +1,1 @@
+"""Procedural traffic simulator that writes style-labelled drive logs (`sddt data synth`)."""

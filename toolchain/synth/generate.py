@@ -1,0 +1,149 @@
+"""`sddt data synth`: simulate scenes and write one drive log per (scene, style).
+
+Determinism: everything random comes from numpy Generators seeded by (seed, scene index, stream),
+so a seed gives byte-identical logs whatever the number of worker processes. The three style
+variants of a scene share the scene and its traffic at t = 0; they diverge as the egos differ.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from toolchain import __version__
+from toolchain.atomic import sha256_file, write_json
+from toolchain.errors import InputError
+from toolchain.logformat.topics import FORMAT_VERSION
+from toolchain.logformat.writer import DriveLogWriter
+from toolchain.progress import Progress
+from toolchain.synth.config import EGO_STYLES, LogSpec, SynthConfig, plan_logs
+from toolchain.synth.geometry import export_map
+from toolchain.synth.perception import Perception, wrap
+from toolchain.synth.scenes import build_scene
+from toolchain.synth.traffic import TrafficSim
+
+EGO_SIZE = (4.8, 1.9)
+EGO_WHEELBASE = 2.9
+EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z
+MANIFEST = "synth_manifest.json"
+
+
+def _route(sim: TrafficSim, lane: int) -> list[int]:
+    return sim.scene.lanes[lane].segments_ahead(float(sim.s[0]))
+
+
+def generate_log(cfg: SynthConfig, spec: LogSpec, out_dir: Path) -> dict:
+    scene_rng = np.random.default_rng([cfg.seed, spec.scene_index, 0])
+    scene = build_scene(scene_rng, spec.kind, cfg.log_seconds, cfg.warmup_seconds)
+    sim = TrafficSim(scene, np.random.default_rng([cfg.seed, spec.scene_index, 1]), EGO_STYLES[spec.style],
+                     EGO_SIZE, EGO_WHEELBASE)
+    perception = Perception(np.random.default_rng([cfg.seed, spec.scene_index, 2, spec.index]), cfg.perception_range)
+    t0 = EPOCH_NS + spec.scene_index * 3_600_000_000_000 + spec.index * 60_000_000_000
+    map_msg = export_map(scene.corridors, scene.lanes, f"synth-{cfg.seed}-{spec.scene_index:04d}", t0, [
+        _crosswalk_polygon(scene, cw) for cw in scene.crosswalks])
+    for _ in range(int(round(cfg.warmup_seconds * 10))):
+        sim.step()
+    sim.ego_collisions = 0
+    controlled = [(li, ln) for li, ln in enumerate(scene.lanes) if not np.isnan(ln.stop_s)]
+    frames = int(round(cfg.log_seconds * 10))
+    info = {"scene": spec.kind, "style": spec.style, "seed": str(cfg.seed), "scene_index": str(spec.scene_index),
+            "generator": f"sddt-synth {__version__}"}
+    path = out_dir / spec.name
+    speeds = []
+    route_lane = sim.ego_lane()
+    with DriveLogWriter(path, ego_size=EGO_SIZE, wheelbase=EGO_WHEELBASE, info=info,
+                        foxglove_topics=cfg.foxglove_topics) as w:
+        w.map(map_msg)
+        w.style(t0, spec.style)
+        w.route(t0, _route(sim, route_lane))
+        for f in range(frames):
+            t = t0 + f * 100_000_000
+            if f:
+                sim.step()
+            lane_now = sim.ego_lane()
+            if lane_now != route_lane:
+                route_lane = lane_now
+                w.route(t, _route(sim, route_lane))
+            e = sim.ego_state()
+            speeds.append(e["v_lon"])
+            ego_msg = {
+                "timestamp_ns": t, "frame_id": "map",
+                "pose": {"x": round(e["x"], 4), "y": round(e["y"], 4), "heading": round(float(wrap(e["heading"])), 5)},
+                "velocity": {"longitudinal": round(e["v_lon"], 4), "lateral": round(e["v_lat"], 4)},
+                "acceleration": {"longitudinal": round(e["a_lon"], 4), "lateral": round(e["a_lat"], 4)},
+                "yaw_rate": round(e["yaw_rate"], 5), "steering_angle": round(e["steer"], 5),
+            }
+            objs = perception.observe(np.array([e["x"], e["y"]]), sim.view())
+            lights = []
+            if scene.lights is not None:
+                for li, ln in controlled:
+                    st = scene.lights.state(sim.t, ln.light_group)
+                    lights.append({"lane_id": ln.segment_at(ln.stop_s - ln.direction * 1.0), "state": st})
+            w.frame(ego_msg, {"timestamp_ns": t, "frame_id": "map", "objects": objs}, {"timestamp_ns": t, "lights": lights})
+    return {"file": spec.name, "kind": spec.kind, "style": spec.style, "scene_index": spec.scene_index,
+            "frames": frames, "mean_speed": round(float(np.mean(speeds)), 3), "ego_collision_frames": int(sim.ego_collisions),
+            "sha256": sha256_file(path)}
+
+
+def _crosswalk_polygon(scene, cw) -> np.ndarray:
+    c = scene.corridors[cw.corridor]
+    s = np.array([cw.s - 1.5, cw.s + 1.5, cw.s + 1.5, cw.s - 1.5])
+    d = np.array([cw.d_min - 0.5, cw.d_min - 0.5, cw.d_max + 0.5, cw.d_max + 0.5])
+    x, y, _ = c.world(s, d)
+    return np.stack([x, y], axis=1)
+
+
+def _work(args):
+    cfg, spec, out_dir = args
+    return generate_log(cfg, spec, Path(out_dir))
+
+
+def synth(cfg: SynthConfig, out_dir: str | Path, workers: int | None = None, quiet: bool = False) -> dict:
+    """Write the logs and `synth_manifest.json` into out_dir; returns the manifest."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a directory")
+    if out.is_dir():
+        foreign = [p.name for p in out.iterdir() if not (p.name == MANIFEST or p.name.startswith("log_") or p.name.startswith("."))]
+        if foreign:
+            raise InputError(out, f"not empty and not a synth output directory (contains {foreign[:3]}); choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    specs = plan_logs(cfg)
+    workers = workers or min(os.cpu_count() or 1, 8)
+    t_start = time.perf_counter()
+    results = []
+    with Progress(len(specs), "synth", unit="log", quiet=quiet) as bar:
+        if workers > 1 and len(specs) > 1:
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                for r in pool.map(_work, [(cfg, s, str(out)) for s in specs]):
+                    results.append(r)
+                    bar.update(1)
+        else:
+            for s in specs:
+                results.append(generate_log(cfg, s, out))
+                bar.update(1)
+    elapsed = time.perf_counter() - t_start
+    # remove logs of an earlier, larger run into the same directory
+    keep = {r["file"] for r in results}
+    for p in out.glob("log_*.mcap"):
+        if p.name not in keep:
+            p.unlink()
+    frames = sum(r["frames"] for r in results)
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "generator": f"sddt-synth {__version__}",
+        "config": cfg.to_dict(),
+        "logs": results,
+        "frames": frames,
+        "driving_minutes": round(frames / 600.0, 2),
+        "ego_collision_frames": sum(r["ego_collision_frames"] for r in results),
+        "wall_seconds": round(elapsed, 2),
+        "workers": workers,
+    }
+    write_json(out / MANIFEST, manifest)
+    return manifest
