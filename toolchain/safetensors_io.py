@@ -58,7 +58,8 @@ def save(path: str | Path, tensors: Mapping[str, np.ndarray], metadata: Mapping[
     # Widest dtypes first so every tensor starts aligned to its item size in a memory map.
     order = sorted(tensors, key=lambda k: (-np.asarray(tensors[k]).dtype.itemsize, k))
     for name in order:
-        arr = np.ascontiguousarray(tensors[name])
+        arr = np.asarray(tensors[name])
+        arr = arr if arr.flags.c_contiguous else np.array(arr, order="C")  # (keeps 0-d shapes)
         dname = _dtype_name(arr)
         arr = arr.astype(_DTYPES[dname], copy=False)
         nbytes = arr.nbytes

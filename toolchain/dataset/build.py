@@ -161,7 +161,11 @@ def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = N
         merged[split] = {k: (np.concatenate([p[k] for p in parts]) if parts else np.zeros((0,) + v.shape, v.dtype))
                          for k, v in template.items()}
     if len(merged["train"]["style"]) == 0:
-        raise InputError(logs_dir, "the train split has no samples (logs too short for 2 s of history and 5 s of future?)")
+        if not by_split["train"]:
+            raise InputError(logs_dir, f"no scene group went to the train split ({len(groups)} group(s)); "
+                                       "use more logs or lower --val-fraction / --test-fraction")
+        raise InputError(logs_dir, "the train split has no samples (logs shorter than the "
+                                   f"{cfg.features.history / 10:g} s of history plus {cfg.features.future / 10:g} s of future a sample needs?)")
     norm = _normalization(merged["train"])
     manifest: dict = {
         "dataset_version": DATASET_VERSION,

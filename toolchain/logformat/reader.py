@@ -204,7 +204,8 @@ class _Sink:
         rel = None if t is None or self.t_start is None else t - self.t_start
         if severity == "error" and self.strict:
             at = f" (t={rel / 1e9:.1f}s)" if rel is not None else ""
-            raise InputError(self.path, f"{where}: {message}{at}")
+            prefix = "" if where == "file" else f"{where}: "
+            raise InputError(self.path, f"{prefix}{message}{at}")
         key = (severity, where, re.sub(r"\[\d+\]", "[*]", re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", message)))
         p = self.problems.get(key)
         if p is None:
@@ -281,8 +282,11 @@ def _iter_stream(path: Path, sink: _Sink, metadata: dict) -> Iterator[_Raw]:
                     yield _Raw(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
                                ch.message_encoding, rec.log_time, rec.data)
         except _DAMAGE as e:
-            kind = "truncated" if isinstance(e, EOFError) or "EndOfFile" in type(e).__name__ else "corrupted"
-            sink.error("file", f"{kind} MCAP ({type(e).__name__}: {e}); `sddt data build --recover` salvages the complete records")
+            if isinstance(e, EOFError) or "EndOfFile" in type(e).__name__:
+                what = "truncated MCAP (the file ends inside a record, before its footer)"
+            else:
+                what = f"corrupted MCAP ({type(e).__name__}: {e})"
+            sink.error("file", f"{what}; `sddt data build --recover` salvages the complete records")
             raise _Abort from None
 
 

@@ -1,0 +1,40 @@
+"""Shared fixtures: one small synthetic drive-log set and the dataset built from it (session-scoped,
+so the suite synthesises once), plus helpers to craft drive logs byte by byte for bad-input tests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from toolchain.dataset.build import BuildConfig, build
+from toolchain.synth.config import SynthConfig
+from toolchain.synth.generate import synth
+
+# 45 logs of 20 s: 15 scenes, each driven in the three styles (enough for the style statistics).
+TEST_SYNTH = SynthConfig(seed=1234, minutes=15.0, log_seconds=20.0)
+
+
+@pytest.fixture(scope="session")
+def synth_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "logs"
+    synth(TEST_SYNTH, out, workers=2, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_manifest(synth_dir) -> dict:
+    return json.loads((synth_dir / "synth_manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def dataset_dir(synth_dir, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dataset") / "ds"
+    build(synth_dir, out, BuildConfig(), workers=2, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def one_log(synth_dir) -> Path:
+    return sorted(synth_dir.glob("*.mcap"))[0]

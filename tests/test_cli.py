@@ -1,0 +1,67 @@
+"""Integration: the real `sddt` console script, end to end on a tiny data set."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+
+def sddt_cmd() -> list[str]:
+    exe = Path(sys.executable).parent / "sddt"
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "toolchain.cli"]
+
+
+def sddt(*args, check=True):
+    r = subprocess.run(sddt_cmd() + [str(a) for a in args], capture_output=True, text=True, timeout=600)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+@pytest.mark.parametrize("argv", [[], ["data"], ["data", "synth"], ["data", "build"], ["data", "inspect"], ["data", "validate"]])
+def test_help_everywhere(argv):
+    r = sddt(*argv, "--help")
+    assert "usage: sddt" in r.stdout
+
+
+def test_synth_build_inspect_validate(tmp_path):
+    logs, ds = tmp_path / "logs", tmp_path / "ds"
+    r = sddt("data", "synth", "--out", logs, "--minutes", "0.6", "--log-seconds", "12", "--seed", "5", "--unpaired", "--json", "--quiet")
+    synth = json.loads(r.stdout)
+    assert len(synth["logs"]) == 3 and synth["frames"] == 360
+    files = sorted(logs.glob("*.mcap"))
+    assert len(files) == 3 and (logs / "synth_manifest.json").exists()
+    r = sddt("data", "build", logs, "--out", ds, "--json", "--quiet", "--val-fraction", "0.3", "--test-fraction", "0.3")
+    built = json.loads(r.stdout)
+    assert sum(s["samples"] for s in built["splits"].values()) > 0
+    assert (ds / "manifest.json").exists() and (ds / "normalization.json").exists()
+    r = sddt("data", "inspect", files[0], "--json")
+    info = json.loads(r.stdout)
+    assert info["frames"] == 120 and info["topics"]["/ego/state"]["messages"] == 120
+    r = sddt("data", "validate", files[0], "--json")
+    assert json.loads(r.stdout)["ok"] is True
+    # human output too
+    assert "style mix" in sddt("data", "inspect", files[0]).stdout
+    # a second synth into the same directory replaces its own output, never foreign files
+    (logs / "notes.txt").write_text("mine")
+    r = sddt("data", "synth", "--out", logs, "--minutes", "0.6", "--log-seconds", "12", check=False)
+    assert r.returncode == 2 and "not a synth output directory" in r.stderr
+    assert (logs / "notes.txt").read_text() == "mine"
+    shutil.rmtree(ds)
+
+
+def test_internal_errors_exit_3_with_a_log(tmp_path, monkeypatch, capsys):
+    from toolchain import cli
+
+    monkeypatch.setenv("SDDT_LOG_DIR", str(tmp_path))
+    monkeypatch.setattr(cli, "cmd_data_validate", lambda args: 1 / 0)  # build_parser binds it at call time
+    assert cli.main(["data", "validate", "x.mcap"]) == 3
+    err = capsys.readouterr().err
+    logs = list(tmp_path.glob("error-*.log"))
+    assert len(logs) == 1 and str(logs[0]) in err and "ZeroDivisionError" in logs[0].read_text()
+    assert len(err.strip().splitlines()) == 1
