@@ -90,3 +90,11 @@ def test_validator_refuses_unknown_keywords():
     with pytest.raises(SchemaError):
         Validator({"type": "string", "pattern": "^a"})
     assert Validator({"type": "number"}).errors(float("inf"))
+
+
+def test_format_doc_lists_every_topic_and_schema():
+    from pathlib import Path
+
+    doc = (Path(__file__).parent.parent / "docs" / "drive-log-format.md").read_text()
+    for t in TOPICS:
+        assert f"`{t.name}`" in doc and f"`{t.schema}`" in doc

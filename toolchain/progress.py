@@ -53,7 +53,8 @@ class Progress:
             )
         now = time.perf_counter()
         interval = 0.1 if self.tty else self.log_every
-        if now - self._last_draw >= interval:
+        finished = self.total is not None and self.n >= self.total
+        if now - self._last_draw >= interval and not (finished and not self.tty):  # close() prints the last line
             self._draw(now)
 
     def _draw(self, now: float, final: bool = False) -> None:

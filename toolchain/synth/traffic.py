@@ -40,6 +40,11 @@ LAT_OMEGA = 0.9           # rad/s, bandwidth of the lateral controller
 WINDOW_BACK, WINDOW_FRONT = 160.0, 230.0   # m, traffic is kept around the ego in this window
 SPAWN_CLEAR = 95.0        # m, new traffic only appears farther than this from the ego (unseen)
 
+def _clip(x, lo, hi):
+    """np.clip without its dispatch overhead (it dominates on the small arrays used here)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 _P = ("speed_factor", "headway", "min_gap", "max_accel", "comfort_decel", "politeness", "lc_threshold",
       "safe_decel", "lc_duration", "lat_accel", "clearance", "max_nudge", "yellow_decel", "min_lc_gap")
 
@@ -207,10 +212,10 @@ class TrafficSim:
     # ------------------------------------------------------------------------------------------
     # geometry helpers
     def _idx(self, s):
-        return np.clip((s / DS).astype(np.int64), 0, self.S - 2)
+        return _clip((s / DS).astype(np.int64), 0, self.S - 2)
 
     def _lane_offset(self, lane, s):
-        u = np.clip(s / DS, 0, self.S - 1.001)
+        u = _clip(s / DS, 0, self.S - 1.001)
         i = u.astype(np.int64)
         f = u - i
         return self.loff_geo[lane, i] * (1 - f) + self.loff_geo[lane, i + 1] * f
@@ -220,7 +225,7 @@ class TrafficSim:
 
     def _world(self, idx):
         c, s, d = self.corr[idx], self.s[idx], self.d[idx]
-        u = np.clip(s / DS, 0, self.S - 1.001)
+        u = _clip(s / DS, 0, self.S - 1.001)
         i = u.astype(np.int64)
         f = u - i
         x = self.cxy[c, i, 0] * (1 - f) + self.cxy[c, i + 1, 0] * f
@@ -518,7 +523,7 @@ class TrafficSim:
         dv = v - vlead
         s_star = s0 + np.maximum(0.0, v * T + v * dv / (2 * np.sqrt(a * b)))
         inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.2)) ** 2, 0.0)
-        return np.clip(free - a * inter, -9.0, a)
+        return _clip(free - a * inter, -9.0, a)
 
     # ------------------------------------------------------------------------------------------
     def _band_center(self, drv, ahead=0.0):
@@ -527,7 +532,7 @@ class TrafficSim:
         base = self._lane_offset(lane, st)
         on = self.lc_on[drv]
         tgt = np.where(on, self._lane_offset(np.maximum(self.lc_to[drv], 0), st), base)
-        u = np.clip(self.dir[drv] * (st - self.lc_s0[drv]) / self.lc_len[drv], 0, 1)
+        u = _clip(self.dir[drv] * (st - self.lc_s0[drv]) / self.lc_len[drv], 0, 1)
         sm = u * u * u * (10 - 15 * u + 6 * u * u)
         cur = base + (tgt - base) * np.where(on, sm, 0.0)
         return base, tgt, cur
@@ -572,7 +577,7 @@ class TrafficSim:
             rel_ok = in_view & (blocker | oncoming) & (np.abs(off) < req)
             lo = np.max(np.where(rel_ok & (off < 0), off + req, -np.inf), axis=1)
             hi = np.min(np.where(rel_ok & (off > 0), off - req, np.inf), axis=1)
-            shift = np.clip(0.0, lo, hi)
+            shift = _clip(0.0, lo, hi)
             return shift, lo <= hi
 
         pref, ok_p = interval(self.par[drv, 10][:, None])
@@ -594,7 +599,7 @@ class TrafficSim:
         base, tgt, cur = self._band_center(drv)
         nud, vcap = self._nudges(drv, np.where(self.lc_on[drv], tgt, base) + self.side_off[drv], obs)
         # smooth the nudge target so the lateral reference has no steps
-        self.nudge[drv] += np.clip(nud - self.nudge[drv], -0.08, 0.08)
+        self.nudge[drv] += _clip(nud - self.nudge[drv], -0.08, 0.08)
         # lateral reference a little ahead (anticipation), so lane changes are tracked without lag
         _, _, cur_ahead = self._band_center(drv, ahead=np.maximum(0.4 * self.v[drv], 1.0))
         d_ref = cur_ahead + self.nudge[drv] + self.side_off[drv]
@@ -623,9 +628,9 @@ class TrafficSim:
         e = sig * (d - d_ref)
         vc = np.maximum(vm, 2.0)
         k_cmd = sig * kap / (1 - kap * d) - (LAT_OMEGA / vc) ** 2 * e - 2.0 * (LAT_OMEGA / vc) * np.sin(psi)
-        k_cmd = np.clip(k_cmd, -6.0 / vc**2 - 0.2, 6.0 / vc**2 + 0.2)
-        delta_cmd = np.clip(np.arctan(self.wb[drv] * k_cmd), -MAX_STEER, MAX_STEER)
-        self.delta[drv] += np.clip(delta_cmd - self.delta[drv], -STEER_RATE * DT, STEER_RATE * DT)
+        k_cmd = _clip(k_cmd, -6.0 / vc**2 - 0.2, 6.0 / vc**2 + 0.2)
+        delta_cmd = _clip(np.arctan(self.wb[drv] * k_cmd), -MAX_STEER, MAX_STEER)
+        self.delta[drv] += _clip(delta_cmd - self.delta[drv], -STEER_RATE * DT, STEER_RATE * DT)
         s_prev, d_prev, psi_prev = self.s[drv].copy(), d.copy(), psi.copy()
         sdot = sig * vm * np.cos(psi) / (1 - kap * d)
         self.s[drv] += sdot * DT
