@@ -186,3 +186,7 @@ def test_usage_errors_exit_2(capsys, tmp_path):
     assert e.value.code == 2
     code, _, err = run(capsys, "data", "build", tmp_path / "missing", "--out", tmp_path / "o")
     assert code == 2 and "not a directory" in err
+    code, _, err = run(capsys, "data", "synth", "--out", tmp_path / "s", "--log-seconds", "5")
+    assert code == 2 and "log_seconds" in err and not (tmp_path / "s").exists()
+    code, _, err = run(capsys, "data", "build", tmp_path, "--out", tmp_path.parent / "o2", "--max-agents", "101")
+    assert code == 2 and "max_agents" in err

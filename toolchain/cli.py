@@ -57,10 +57,11 @@ def cmd_data_synth(args) -> int:
     from toolchain.synth.config import SynthConfig
     from toolchain.synth.generate import synth
 
-    defaults = SynthConfig()
-    cfg = SynthConfig(seed=args.seed, minutes=args.minutes, log_seconds=args.log_seconds,
-                      foxglove_topics=not args.no_foxglove, paired_styles=not args.unpaired,
-                      scene_weights=defaults.scene_weights)
+    try:
+        cfg = SynthConfig(seed=args.seed, minutes=args.minutes, log_seconds=args.log_seconds,
+                          foxglove_topics=not args.no_foxglove, paired_styles=not args.unpaired)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
     m = synth(cfg, args.out, workers=args.workers, quiet=args.quiet)
     styles = {}
     for r in m["logs"]:
