@@ -263,7 +263,7 @@ class TrafficSim:
             for s in np.sort(rng.uniform(lo, hi, size=n)):
                 if self.lcorr[li] == 0 and abs(s - ego_s) < 15:
                     continue
-                self._try_spawn_vehicle(li, float(s), initial=True)
+                self._try_spawn_vehicle(li, float(s))
         if sc.slow_leader is not None:
             ahead, factor = sc.slow_leader
             s = ego_s + ahead
@@ -326,7 +326,7 @@ class TrafficSim:
         bad = lat & ((np.abs(rel) < 20.0) | (static & (rel > -10.0) & (rel < 45.0)))
         return not bad.any()
 
-    def _try_spawn_vehicle(self, lane, s, initial=False):
+    def _try_spawn_vehicle(self, lane, s):
         if not self._lane_exists(np.array([lane]), np.array([s]))[0]:
             return None
         stop = self.lstop[lane]
@@ -569,7 +569,6 @@ class TrafficSim:
         blocker = ((k == STATIC) | ((k == PED) & ~crossing_ped))[None, :] | ((v_al > -0.5) & (np.abs(obs["v"][cols])[None, :] < 8.0) & (np.abs(off) > 0.5))
         oncoming = ((k == VEH) | (k == CYC))[None, :] & (v_al < -0.5)
         in_view = same & not_self & (rel > -obs["hl"][cols][None, :] - self.Lm[drv][:, None]) & (rel < look)
-        rows = np.arange(n)
         needs = (in_view & blocker & (np.abs(off) < need)).any(axis=1)
 
         def interval(clear):
@@ -589,7 +588,6 @@ class TrafficSim:
         out[use_p] = pref[use_p]
         out[use_t] = tight[use_t]
         cap[use_t] = 4.0
-        del rows
         return out, cap
 
     def step(self):
