@@ -38,3 +38,14 @@ def dataset_dir(synth_dir, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def one_log(synth_dir) -> Path:
     return sorted(synth_dir.glob("*.mcap"))[0]
+
+
+@pytest.fixture(scope="session")
+def smoke_run(dataset_dir, tmp_path_factory):
+    """A teacher trained with the smoke preset (seconds): (run dir, summary, (model overrides, train config))."""
+    from teacher.train import load_preset, train
+
+    m, t = load_preset("smoke")
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    summary = train(dataset_dir, out, m, t, quiet=True)
+    return out, summary, (m, t)

@@ -23,7 +23,8 @@ def sddt(*args, check=True):
     return r
 
 
-@pytest.mark.parametrize("argv", [[], ["data"], ["data", "synth"], ["data", "build"], ["data", "inspect"], ["data", "validate"]])
+@pytest.mark.parametrize("argv", [[], ["data"], ["data", "synth"], ["data", "build"], ["data", "inspect"], ["data", "validate"],
+                                  ["train-teacher"], ["plan"]])
 def test_help_everywhere(argv):
     r = sddt(*argv, "--help")
     assert "usage: sddt" in r.stdout
@@ -65,3 +66,33 @@ def test_internal_errors_exit_3_with_a_log(tmp_path, monkeypatch, capsys):
     logs = list(tmp_path.glob("error-*.log"))
     assert len(logs) == 1 and str(logs[0]) in err and "ZeroDivisionError" in logs[0].read_text()
     assert len(err.strip().splitlines()) == 1
+
+
+def test_plan_writes_plans_the_stock_reader_reads(smoke_run, one_log, tmp_path):
+    import jsonschema
+    from mcap.reader import make_reader
+
+    out_dir, _, _ = smoke_run
+    plans = tmp_path / "plans.mcap"
+    r = sddt("plan", "--model", out_dir / "model", "--log", one_log, "--style", "aggressive", "--out", plans,
+             "--steps", "3", "--candidates", "4", "--every", "40", "--json", "--quiet")
+    s = json.loads(r.stdout)
+    assert s["frames"] >= 3 and plans.exists()
+    seen = {}
+    with open(plans, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for sch, ch, msg in reader.iter_messages():
+            obj = json.loads(msg.data)
+            jsonschema.Draft202012Validator(json.loads(sch.data)).validate(obj)
+            seen[ch.topic] = seen.get(ch.topic, 0) + 1
+            if ch.topic == "/plan/selected":
+                assert len(obj["poses"]) == 50 and obj["style"] == "aggressive" and obj["sampler"] == "ddim"
+            if ch.topic == "/plan/candidates":
+                assert len(obj["candidates"]) == 4
+            if ch.topic == "/plan/guidance":
+                assert len(obj["steps"]) == 3 and obj["mode"] == "dynamic"
+    assert seen["/plan/selected"] == seen["/plan/candidates"] == seen["/plan/guidance"] == s["frames"]
+    bad = sddt("plan", "--model", out_dir / "model", "--log", one_log, "--style", "sporty", "--out", tmp_path / "x.mcap", check=False)
+    assert bad.returncode == 2 and "unknown style" in bad.stderr and not (tmp_path / "x.mcap").exists()
+    bad = sddt("plan", "--model", tmp_path, "--log", one_log, "--style", "normal", "--out", tmp_path / "x.mcap", check=False)
+    assert bad.returncode == 2 and "not a checkpoint" in bad.stderr

@@ -69,7 +69,7 @@ def test_styles_differ_in_speed_and_headway(logs):
     speed = {s: [] for s in STYLES}
     headway = {s: [] for s in STYLES}
     for log in logs:
-        style = log.styles[0][1]
+        style = log.main_style
         speed[style].append(log.ego[:, 3].mean())
         headway[style] += _headways(log)
     v = [np.mean(speed[s]) for s in STYLES]

@@ -133,6 +133,49 @@ def cmd_data_validate(args) -> int:
     return EXIT_BAD_INPUT if errors else EXIT_OK
 
 
+# ---- train-teacher -----------------------------------------------------------------------------------
+def cmd_train_teacher(args) -> int:
+    from teacher.train import effective_config, train
+
+    model, tcfg = effective_config(args.preset, args.config, args.steps)
+    s = train(args.data, args.out, model, tcfg, resume=args.resume, device=args.device, quiet=args.quiet)
+    _emit(args, s, f"trained {s['steps']} steps ({s['parameters']} parameters) on {s['device']} x{s['processes']} in "
+                   f"{s['wall_s']} s ({s['samples_per_s']} samples/s); loss {s['final_loss']}, val loss {s['val_loss']}; "
+                   f"model: {s['model']}")
+    return EXIT_OK
+
+
+# ---- plan --------------------------------------------------------------------------------------------
+def _planner_from_args(args, model, meta):
+    from toolchain.diffusion.samplers import SamplerSpec
+    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+    from toolchain.planning.guidance import GuidanceConfig
+    from toolchain.planning.planner import Planner, PlannerConfig
+    from toolchain.planning.selection import SelectionConfig
+
+    try:
+        steps = args.steps if args.steps is not None else (1000 if args.sampler == "ddpm" else 15)
+        cfg = PlannerConfig(num_candidates=args.candidates, sampler=SamplerSpec(args.sampler, steps),
+                            guidance=GuidanceConfig(mode=args.guidance), selection=SelectionConfig(mode=args.selection))
+        schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
+    except (ValueError, TypeError) as e:
+        raise InputError(None, str(e)) from None
+    return Planner(model, schedule, cfg)
+
+
+def cmd_plan(args) -> int:
+    from teacher.train import load_model
+    from toolchain.planning.plan_log import plan_log
+
+    model, meta = load_model(args.model, device=args.device or "cpu")
+    planner = _planner_from_args(args, model, meta)
+    s = plan_log(planner, meta["features"], args.log, args.out, args.style, seed=args.seed, every=args.every,
+                 quiet=args.quiet, model_info={"model": str(args.model)})
+    _emit(args, s, f"planned {s['frames']} frames of {s['log']} ({s['style']}, {s['sampler']}) -> {s['out']}; "
+                   f"mean planned speed {s['mean_planned_speed']} m/s, {s['fallbacks']} fallback stops")
+    return EXIT_OK
+
+
 # ---- parser -----------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sddt", description="Distil, quantize, validate and gate the SDD diffusion trajectory planner.")
@@ -186,7 +229,45 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("file", type=Path, metavar="FILE")
     v.add_argument("--json", action="store_true", help="print JSON on stdout")
     v.set_defaults(func=cmd_data_validate)
+    _add_train_teacher(sub)
+    pl = sub.add_parser("plan", help="plan frame by frame over a drive log and write the plans to MCAP",
+                        description="Run the planner (K candidates, sampler with dynamic guidance, feasibility "
+                                    "post-processing, cost-based selection) at every frame of a drive log; writes "
+                                    "/plan/selected, /plan/candidates, /plan/guidance and /viz/plan to OUT.")
+    pl.add_argument("--model", type=Path, required=True, help="a trained model directory (e.g. RUN/model)")
+    pl.add_argument("--log", type=Path, required=True, help="the drive log (.mcap)")
+    pl.add_argument("--style", required=True, help="aggressive, normal or conservative")
+    pl.add_argument("--out", type=Path, required=True, help="the plan file to write (.mcap)")
+    pl.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddim", help="ddim (default) or ddpm (all 1000 steps)")
+    pl.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default 15)")
+    pl.add_argument("--candidates", type=_positive(int), default=16, help="K candidates per call (default 16)")
+    pl.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default="dynamic", help="guidance (default dynamic)")
+    pl.add_argument("--selection", choices=("cost", "base"), default="cost", help="cost-based selection or the first valid candidate")
+    pl.add_argument("--every", type=_positive(int), default=1, help="plan every k-th frame (default 1)")
+    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--device", default=None, help="cpu or cuda")
+    pl.add_argument("--json", action="store_true")
+    pl.add_argument("--quiet", action="store_true")
+    pl.set_defaults(func=cmd_plan)
     return p
+
+
+def _add_train_teacher(sub) -> None:
+    t = sub.add_parser("train-teacher", help="train the SDD Planner teacher (1000-step DDPM)",
+                       description="Train the full-precision teacher with the epsilon-prediction loss: AdamW, EMA, "
+                                   "warm-up + cosine LR, gradient clipping, validation loss, atomic checkpoints every "
+                                   "ckpt_every steps. Launch with torchrun for several processes (gloo on CPU, NCCL on CUDA).")
+    t.add_argument("--data", type=Path, required=True, help="dataset directory (sddt data build)")
+    t.add_argument("--out", type=Path, required=True, help="run directory; the trained model lands in OUT/model")
+    t.add_argument("--preset", choices=("smoke", "default", "paper"), default="default",
+                   help="smoke: seconds, for tests; default: the embedded default (<= 20 min on 2 CPU cores); paper: D=128, H=8, B=32, for a GPU")
+    t.add_argument("--config", type=Path, default=None, help="a TOML file with [model] and [train] tables instead of a preset")
+    t.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
+    t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    t.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    t.add_argument("--quiet", action="store_true", help="no progress display")
+    t.set_defaults(func=cmd_train_teacher)
 
 
 def _internal_error(exc: BaseException) -> int:

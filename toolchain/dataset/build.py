@@ -77,7 +77,7 @@ def _log_samples(args) -> dict:
     return {
         "path": str(path), "samples": stacked, "count": len(samples),
         "group": log.info.get("scene_index", Path(path).stem), "kind": log.info.get("scene", "unknown"),
-        "style": log.styles[0][1] if log.styles else None,
+        "style": log.main_style,
         "warnings": log.warnings, "recovery": None if log.recovery is None else asdict(log.recovery),
         "recovery_summary": None if log.recovery is None else log.recovery.summary(),
         "agents_truncated": truncated,
@@ -122,7 +122,26 @@ def _normalization(train: dict[str, np.ndarray]) -> dict:
         else:
             mean, std = flat.mean(axis=0), flat.std(axis=0)
         stats[key] = {"mean": [round(float(v), 6) for v in mean], "std": [round(float(max(v, 1e-3)), 6) for v in std]}
+    stats["ego_future_pca"] = trajectory_pca(train["ego_future"][..., :2])
     return stats
+
+
+def trajectory_pca(fut: np.ndarray, floor: float = 1e-3) -> dict:
+    """Whitening basis of the target trajectories (S, F, 2): mean (2F), orthonormal components
+    (2F x 2F, columns by decreasing variance) and their standard deviations (floored at `floor`
+    metres). The diffusion models run in these whitened coordinates: a linear, invertible change
+    of variables in which every coordinate has unit variance on the train split, so the residual
+    error of a denoising step lands in the directions the data actually varies in (smooth
+    motions), not as independent jitter on each waypoint."""
+    x = fut.reshape(len(fut), -1).astype(np.float64)
+    mean = x.mean(axis=0)
+    cov = np.cov(x - mean, rowvar=False) if len(x) > 1 else np.eye(x.shape[1])
+    vals, vecs = np.linalg.eigh(cov)
+    order = np.argsort(vals)[::-1]
+    vals, vecs = vals[order], vecs[:, order]
+    vecs = vecs * np.where(vecs[np.abs(vecs).argmax(axis=0), np.arange(vecs.shape[1])] < 0, -1.0, 1.0)  # sign convention
+    return {"mean": np.round(mean, 6).tolist(), "components": np.round(vecs, 8).tolist(),
+            "std": np.round(np.maximum(np.sqrt(np.maximum(vals, 0.0)), floor), 6).tolist()}
 
 
 def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = None, recover: bool = False,

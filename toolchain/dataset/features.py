@@ -187,6 +187,8 @@ class SampleExtractor:
         self.obs_col = col
 
     def sample(self, f0: int) -> dict[str, np.ndarray]:
+        """The sample at planning instant f0 (needs `history` frames before it; the future part is
+        zero-padded where the log ends, as when planning on the last frames)."""
         cfg, log = self.cfg, self.log
         out = empty_sample(cfg)
         H, F = cfg.history, cfg.future
@@ -199,8 +201,10 @@ class SampleExtractor:
         hh = wrap(hist[:, 2] - eh)
         out["ego_hist"][:] = np.column_stack([hp, np.cos(hh), np.sin(hh), hist[:, 3], hist[:, 5], hist[:, 7]])
         out["ego_hist_mask"][:] = True
-        fut = log.ego[f0 + 1:f0 + F + 1]
-        out["ego_future"][:] = np.column_stack([to_ego(fut[:, :2], origin, eh), wrap(fut[:, 2] - eh)])
+        fut = log.ego[f0 + 1:f0 + F + 1]         # shorter near the end of a log (planning there)
+        n_fut = len(fut)
+        if n_fut:
+            out["ego_future"][:n_fut] = np.column_stack([to_ego(fut[:, :2], origin, eh), wrap(fut[:, 2] - eh)])
         # ---- agents ------------------------------------------------------------------------
         sl = log.objects_at(f0)
         rows = np.arange(sl.start, sl.stop)
@@ -228,8 +232,9 @@ class SampleExtractor:
             out["agents_class"][:n] = log.obj_class[rows]
             out["agents_valid"][:n] = (dist <= cfg.agent_range) & (conf >= CONF_MIN)
             ffr = np.arange(f0 + 1, f0 + F + 1)
-            fidx = self.obs_index[ffr][:, cols].T              # (n, F)
-            fhave = fidx >= 0
+            inlog = ffr < log.num_frames
+            fidx = self.obs_index[np.minimum(ffr, log.num_frames - 1)][:, cols].T   # (n, F)
+            fhave = (fidx >= 0) & inlog[None, :]
             fp = to_ego(log.obj_state[np.maximum(fidx, 0)][..., :2], origin, eh)
             out["agents_future"][:n] = np.where(fhave[..., None], fp, 0.0)
             out["agents_future_mask"][:n] = fhave
@@ -268,7 +273,8 @@ class SampleExtractor:
                 out["lights_valid"][r] = True
         # ---- scalars -----------------------------------------------------------------------
         out["speed_limit"][()] = self._speed_limit(ex, ey, eh)
-        out["style"][()] = STYLES.index(log.style_at(t0))
+        style = log.style_at(t0)
+        out["style"][()] = STYLES.index(style) if style is not None else STYLES.index("normal")
         out["log_index"][()] = self.log_index
         out["frame"][()] = f0
         out["t_ns"][()] = t0

@@ -154,6 +154,16 @@ class DriveLog:
                 break
         return current
 
+    @property
+    def main_style(self) -> str | None:
+        """The style that covers most of the log's frames."""
+        counts: dict[str, int] = {}
+        for t in self.t_ns[:: max(self.num_frames // 200, 1)]:
+            s = self.style_at(int(t))
+            if s is not None:
+                counts[s] = counts.get(s, 0) + 1
+        return max(counts, key=counts.get) if counts else None
+
     def route_at(self, t_ns: int) -> tuple[int, ...] | None:
         current = None
         for t, r in self.routes:

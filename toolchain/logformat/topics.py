@@ -48,6 +48,15 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/viz/map", "foxglove.SceneUpdate", False, "latched"),
 )
 TOPIC_BY_NAME = {t.name: t for t in TOPICS}
+
+# Plan files written by `sddt plan` (a separate MCAP beside the drive log; open both in Foxglove).
+PLAN_TOPICS: tuple[Topic, ...] = (
+    Topic("/plan/selected", "sddt.Plan", True, "per planning call"),
+    Topic("/plan/candidates", "sddt.PlanCandidates", True, "per planning call"),
+    Topic("/plan/guidance", "sddt.GuidanceTrace", True, "per planning call"),
+    Topic("/viz/plan", "foxglove.SceneUpdate", False, "per planning call"),
+)
+PLAN_METADATA = "sddt.plan"
 REQUIRED_TOPICS = tuple(t.name for t in TOPICS if t.required)
 
 
@@ -68,4 +77,4 @@ def validator(name: str) -> Validator:
 
 
 def schema_names() -> list[str]:
-    return sorted({t.schema for t in TOPICS})
+    return sorted({t.schema for t in TOPICS + PLAN_TOPICS})

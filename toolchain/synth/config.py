@@ -78,6 +78,7 @@ class SynthConfig:
     minutes: float = 60.0         # total driving to generate (all logs together)
     log_seconds: float = 30.0     # length of one drive log
     warmup_seconds: float = 5.0   # simulated before recording starts, so traffic is settled
+    style_onset: float = 2.0      # s into the log at which the log's style starts (before: normal)
     paired_styles: bool = True    # each scene is driven once per style (same map, same traffic at t=0)
     scene_weights: tuple[float, float, float, float] = (0.25, 0.25, 0.2, 0.3)  # SCENE_KINDS
     perception_range: float = 80.0  # m, tracked objects beyond it are not reported
@@ -86,6 +87,8 @@ class SynthConfig:
     def __post_init__(self):
         if not self.minutes > 0 or not self.log_seconds >= 10:
             raise ValueError("minutes must be > 0 and log_seconds >= 10")
+        if not 0 <= self.style_onset < self.log_seconds - 5:
+            raise ValueError("style_onset must leave at least 5 s of the log after it")
         if len(self.scene_weights) != len(SCENE_KINDS) or min(self.scene_weights) < 0 or sum(self.scene_weights) <= 0:
             raise ValueError(f"scene_weights needs {len(SCENE_KINDS)} non-negative weights")
 

@@ -40,8 +40,13 @@ def _route(sim: TrafficSim, lane: int) -> list[int]:
 def generate_log(cfg: SynthConfig, spec: LogSpec, out_dir: Path) -> dict:
     scene_rng = np.random.default_rng([cfg.seed, spec.scene_index, 0])
     scene = build_scene(scene_rng, spec.kind, cfg.log_seconds, cfg.warmup_seconds)
-    sim = TrafficSim(scene, np.random.default_rng([cfg.seed, spec.scene_index, 1]), EGO_STYLES[spec.style],
+    # The three style variants of a scene share everything up to the style switch: traffic warms up
+    # and the first `style_onset` seconds are recorded with the ego driving the normal style, then
+    # the log's style starts (a new /driver/style segment). Samples just after the switch therefore
+    # have the same history in all three variants and differ only in the style label and the future.
+    sim = TrafficSim(scene, np.random.default_rng([cfg.seed, spec.scene_index, 1]), EGO_STYLES["normal"],
                      EGO_SIZE, EGO_WHEELBASE)
+    onset = int(round(cfg.style_onset * 10))
     perception = Perception(np.random.default_rng([cfg.seed, spec.scene_index, 2, spec.index]), cfg.perception_range)
     t0 = EPOCH_NS + spec.scene_index * 3_600_000_000_000 + spec.index * 60_000_000_000
     map_msg = export_map(scene.corridors, scene.lanes, f"synth-{cfg.seed}-{spec.scene_index:04d}", t0, [
@@ -59,12 +64,16 @@ def generate_log(cfg: SynthConfig, spec: LogSpec, out_dir: Path) -> dict:
     with DriveLogWriter(path, ego_size=EGO_SIZE, wheelbase=EGO_WHEELBASE, info=info,
                         foxglove_topics=cfg.foxglove_topics) as w:
         w.map(map_msg)
-        w.style(t0, spec.style)
+        w.style(t0, "normal" if onset > 0 else spec.style)
         w.route(t0, _route(sim, route_lane))
         for f in range(frames):
             t = t0 + f * 100_000_000
             if f:
                 sim.step()
+            if f == onset:
+                sim.set_ego_params(EGO_STYLES[spec.style])
+                if onset > 0 and spec.style != "normal":
+                    w.style(t, spec.style)
             lane_now = sim.ego_lane()
             if lane_now != route_lane:
                 route_lane = lane_now

@@ -865,6 +865,10 @@ class TrafficSim:
         return MoverView(self.uid[idx], [self.cls[i] for i in idx], x, y, h, speed * np.cos(h), speed * np.sin(h),
                          self.Lm[idx], self.Wm[idx])
 
+    def set_ego_params(self, params: DriverParams) -> None:
+        """Switch the ego's driver model (a style segment starts)."""
+        self.par[0] = [getattr(params, k) for k in _P]
+
     def ego_state(self) -> dict:
         x, y, h = self.headings(np.array([0]))
         v = float(self.v[0])

@@ -1,0 +1,66 @@
+"""The SDD Planner's model configuration (a frozen dataclass whose cross-field rules are checked
+when it is built) and the presets' model sizes."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+ATTENTION_VARIANTS = ("uniform", "static", "learnable")  # the paper's Table IV
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    d_model: int = 64             # D, feature dimension (the paper: 128)
+    heads: int = 4                # H, attention heads (the paper: 8)
+    st_layers: int = 1            # spatio-temporal (A_t x A_s) fusion blocks over agent-time tokens
+    agent_layers: int = 1         # distance-aware multi-head self-attention blocks over agents
+    fusion_layers: int = 1        # self-attention over all scene tokens (multi-source fusion)
+    denoiser_layers: int = 3      # adaLN transformer blocks of eps_theta
+    chunk: int = 5                # waypoints per denoiser token (50 waypoints -> 10 tokens)
+    attention: str = "learnable"  # uniform | static | learnable (distance-aware attention variant)
+    kappa_init: float = 0.1       # section IV-B: kappa initialised at 0.1, constrained to (0, 1]
+    gamma: float = 0.05           # section IV-B: temporal attenuation coefficient
+    perception_range: float = 80.0  # m: pairwise distances beyond it count as infinite
+    time_stride: int = 2          # the encoder reads every k-th history step (t0 always): 2 -> 5 Hz
+    # input shapes; they must match the dataset (checked when a model meets a dataset)
+    history: int = 20             # past steps (the time axis has history + 1 entries)
+    future: int = 50              # T_pred
+    max_agents: int = 32          # N
+    max_lanes: int = 32
+    lane_points: int = 20
+    max_lights: int = 8
+
+    def __post_init__(self):
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model {self.d_model} must be divisible by heads {self.heads}")
+        if self.future % self.chunk:
+            raise ValueError(f"future {self.future} must be divisible by chunk {self.chunk}")
+        if self.attention not in ATTENTION_VARIANTS:
+            raise ValueError(f"attention must be one of {ATTENTION_VARIANTS}, got {self.attention!r}")
+        if not 0 < self.kappa_init <= 1:
+            raise ValueError("kappa_init must be in (0, 1]")
+        if min(self.st_layers, self.agent_layers, self.fusion_layers) < 0 or self.denoiser_layers < 1:
+            raise ValueError("layer counts must be >= 0 (denoiser >= 1)")
+        if not 1 <= self.time_stride <= self.history:
+            raise ValueError("time_stride must be in [1, history]")
+        if not 1 <= self.max_agents <= 100:
+            raise ValueError("max_agents must be in [1, 100] (the paper's N <= 100)")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown model config keys {sorted(unknown)}")
+        return cls(**d)
+
+    @property
+    def encoder_steps(self) -> int:
+        """Length of the encoder's time axis: t0 and every time_stride-th step before it."""
+        return self.history // self.time_stride + 1
+
+    def input_shapes(self) -> dict:
+        return {k: getattr(self, k) for k in ("history", "future", "max_agents", "max_lanes", "lane_points", "max_lights")}

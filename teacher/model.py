@@ -1,0 +1,111 @@
+"""The SDD Planner network: normaliser + Multi-Source Style-Aware Encoder + denoiser.
+
+The model interface every planner uses (teacher, student, deployable):
+    cond = model.encode(batch)            # once per planning call
+    cond = model.repeat_cond(cond, K)     # K candidates share one encoding
+    eps  = model.eps(x_t, t, cond)        # per denoising step
+    model.normalizer.traj_to_model / traj_from_model  # metres <-> the model's trajectory space
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from teacher.config import ModelConfig
+from teacher.denoiser import Denoiser
+from teacher.encoder import StyleAwareEncoder
+
+NORM_KEYS = ("ego_hist", "agents", "lanes", "lanes_attr", "lights", "ego_future")
+
+
+class Normalizer(nn.Module):
+    """Per-channel standardisation with the train split's statistics (stored with the model)."""
+
+    def __init__(self, stats: dict | None, cfg: ModelConfig):
+        super().__init__()
+        self.time_stride = cfg.time_stride
+        dims = {"ego_hist": 7, "agents": 8, "lanes": 8, "lanes_attr": 6, "lights": 6, "ego_future": 3}
+        for k in NORM_KEYS:
+            mean = torch.zeros(dims[k]) if stats is None else torch.tensor(stats[k]["mean"], dtype=torch.float32)
+            std = torch.ones(dims[k]) if stats is None else torch.tensor(stats[k]["std"], dtype=torch.float32)
+            if mean.shape != (dims[k],) or std.shape != (dims[k],):
+                raise ValueError(f"normalisation statistics for {k} have the wrong size")
+            self.register_buffer(f"{k}_mean", mean)
+            self.register_buffer(f"{k}_std", std)
+        F = cfg.future
+        pca = None if stats is None else stats.get("ego_future_pca")
+        if stats is not None and pca is None:
+            raise ValueError("normalisation statistics lack 'ego_future_pca' (dataset built by an older sddt; rebuild it)")
+        mean = torch.zeros(2 * F) if pca is None else torch.tensor(pca["mean"], dtype=torch.float32)
+        comps = torch.eye(2 * F) if pca is None else torch.tensor(pca["components"], dtype=torch.float32)
+        std = torch.ones(2 * F) if pca is None else torch.tensor(pca["std"], dtype=torch.float32)
+        if mean.shape != (2 * F,) or comps.shape != (2 * F, 2 * F) or std.shape != (2 * F,):
+            raise ValueError(f"trajectory whitening statistics must be of size {2 * F}")
+        self.F = F
+        self.register_buffer("traj_mean", mean)
+        self.register_buffer("traj_basis", comps)     # columns: principal directions
+        self.register_buffer("traj_std", std)
+
+    def _n(self, x, key, mask=None):
+        y = (x - getattr(self, f"{key}_mean")) / getattr(self, f"{key}_std")
+        if mask is not None:
+            y = y * mask[..., None].to(y.dtype)
+        return y
+
+    def inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        T = batch["ego_hist"].shape[1]
+        k = self.time_stride
+        steps = torch.arange(T - 1, -1, -k, device=batch["ego_hist"].device).flip(0)   # ..., t0 - k, t0
+        batch = dict(batch, ego_hist=batch["ego_hist"][:, steps], ego_hist_mask=batch["ego_hist_mask"][:, steps],
+                     agents=batch["agents"][:, :, steps], agents_mask=batch["agents_mask"][:, :, steps])
+        lanes_valid = batch["lanes_valid"]
+        pos = torch.cat([torch.zeros_like(batch["agents"][:, :1, -1, :2]), batch["agents"][:, :, -1, :2]], 1)
+        return {
+            "ego_hist": self._n(batch["ego_hist"], "ego_hist", batch["ego_hist_mask"]),
+            "ego_hist_mask": batch["ego_hist_mask"],
+            "agents": self._n(batch["agents"], "agents", batch["agents_mask"]),
+            "agents_mask": batch["agents_mask"],
+            "agents_valid": batch["agents_valid"],
+            "agents_class": batch["agents_class"],
+            "lanes": self._n(batch["lanes"], "lanes", lanes_valid[..., None].expand(batch["lanes"].shape[:3])),
+            "lanes_attr": self._n(batch["lanes_attr"], "lanes_attr", lanes_valid),
+            "lanes_valid": lanes_valid,
+            "lights": self._n(batch["lights"], "lights", batch["lights_valid"]),
+            "lights_valid": batch["lights_valid"],
+            "speed_limit": batch["speed_limit"].float() / 15.0,
+            "pos_t0": pos,
+        }
+
+    def traj_to_model(self, xy: torch.Tensor) -> torch.Tensor:
+        """Metres (..., F, 2) -> the model's trajectory space: whitened principal coordinates of
+        the train split's trajectories (a linear, invertible map; the diffusion runs there)."""
+        flat = xy.reshape(*xy.shape[:-2], 2 * self.F) - self.traj_mean
+        return ((flat @ self.traj_basis) / self.traj_std).reshape(xy.shape)
+
+    def traj_from_model(self, z: torch.Tensor) -> torch.Tensor:
+        flat = (z.reshape(*z.shape[:-2], 2 * self.F) * self.traj_std) @ self.traj_basis.T + self.traj_mean
+        return flat.reshape(z.shape)
+
+
+class SDDPlanner(nn.Module):
+    def __init__(self, cfg: ModelConfig, norm_stats: dict | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.normalizer = Normalizer(norm_stats, cfg)
+        self.encoder = StyleAwareEncoder(cfg)
+        self.denoiser = Denoiser(cfg)
+
+    def encode(self, batch: dict[str, torch.Tensor], style: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        style = batch["style"] if style is None else style
+        return self.encoder(self.normalizer.inputs(batch), style)
+
+    @staticmethod
+    def repeat_cond(cond: dict[str, torch.Tensor], k: int) -> dict[str, torch.Tensor]:
+        return {key: v.repeat_interleave(k, dim=0) for key, v in cond.items()}
+
+    def eps(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.denoiser(x_t, t, cond)
+
+    def forward(self, x_t, t, batch):
+        return self.eps(x_t, t, self.encode(batch))

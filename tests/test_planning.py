@@ -1,0 +1,218 @@
+"""Guidance, feasibility, selection and the planner: guidance lowers collision energy with a
+vehicle in the path; selection returns a feasible plan when every candidate is infeasible or NaN;
+the planner is finite and deterministic for a seed."""
+
+import math
+
+import pytest
+import torch
+
+from toolchain.diffusion.samplers import SamplerSpec
+from toolchain.diffusion.schedule import NoiseSchedule
+from toolchain.planning.guidance import GuidanceConfig, collision_energy, lam, speeds, weights
+from toolchain.planning.planner import Planner, PlannerConfig
+from toolchain.planning.scene import SceneContext
+from toolchain.planning.selection import FeasibilityLimits, SelectionConfig, controlled_stop, make_feasible, select
+
+F = 50
+
+
+def straight(B=1, v=10.0):
+    t = torch.arange(1, F + 1, dtype=torch.float32) * 0.1
+    x = torch.stack([v * t, torch.zeros(F)], -1)
+    return x[None].expand(B, -1, -1).clone()
+
+
+def context(B=1, agent_xy=(30.0, 0.0), agent_v=(-5.0, 0.0), valid=True, ego_speed=10.0):
+    N = 2
+    pos = torch.zeros(B, N, 2)
+    vel = torch.zeros(B, N, 2)
+    pos[:, 0] = torch.tensor(agent_xy)
+    vel[:, 0] = torch.tensor(agent_v)
+    steps = torch.arange(1, F + 1, dtype=torch.float32) * 0.1
+    fut = pos[:, :, None] + vel[:, :, None] * steps[None, None, :, None]
+    av = torch.zeros(B, N, dtype=torch.bool)
+    av[:, 0] = valid
+    path = torch.stack([torch.linspace(0, 60, 20), torch.zeros(20)], -1)[None].expand(B, -1, -1)
+    cap = torch.full((B, F), float("inf"))
+    return SceneContext(fut, av, pos, vel, torch.full((B,), ego_speed), torch.full((B,), 13.9), torch.full((B,), 13.9),
+                        torch.zeros(B), torch.ones(B), path.clone(), cap)
+
+
+def test_lambda_schedule():
+    assert lam(0, 1000) == pytest.approx(0.3) and lam(1000, 1000) == pytest.approx(1.5)
+
+
+def test_collision_energy_and_weights_closed_forms():
+    ctx = context()
+    x = straight()
+    d = (x[:, None] - ctx.agents_future).norm(dim=-1)[:, 0]
+    assert collision_energy(x, ctx).item() == pytest.approx(torch.exp(-d**2 / 2.5**2).sum().item(), rel=1e-5)
+    cfg = GuidanceConfig(v_max_rel=20.0, eps=0.5)
+    ctx.cap_x = torch.full((1, F), 20.0)
+    w_c, w_s = weights(x, 999, 1000, ctx, cfg)
+    alpha = 1.2 / 1.8 * (1 + 0.8 * 0.999)
+    v_rel = 15.0                                 # ego 10 m/s towards an agent coming at 5 m/s
+    assert w_c.item() == pytest.approx(alpha / (d.min().item() + 0.5) * (v_rel / 20.0), rel=1e-4)
+    # the default normalises by the scene's largest closing speed: the only agent gets 1
+    w_c2, _ = weights(x, 999, 1000, ctx, GuidanceConfig())
+    assert w_c2.item() == pytest.approx(alpha / (d.min().item() + 0.5), rel=1e-4)
+    beta = 2.5 * (1 - 0.6 * 0.999)
+    # the agent ahead in the path caps the benchmark speed, so |dv| is measured against that cap
+    assert 0 < w_s.item() <= beta * 1.5 + 1e-6
+    assert weights(x, 999, 1000, context(valid=False), cfg)[0].item() == 0.0   # no valid agent, no collision weight
+    fw = weights(x, 999, 1000, ctx, GuidanceConfig(mode="fixed"))
+    assert fw[0].item() == pytest.approx(0.6) and fw[1].item() == pytest.approx(0.4)
+    assert torch.allclose(speeds(x), torch.full((1, F), 10.0))
+
+
+class PathModel(torch.nn.Module):
+    """A stand-in denoiser that always predicts the noise of a straight 10 m/s path (a model that
+    would drive straight through whatever is ahead)."""
+
+    class Norm:
+        @staticmethod
+        def traj_to_model(x):
+            return x / 20.0
+
+        @staticmethod
+        def traj_from_model(z):
+            return z * 20.0
+
+    class Cfg:
+        future = F
+
+    def __init__(self, schedule):
+        super().__init__()
+        self.normalizer, self.cfg, self.schedule = self.Norm(), self.Cfg(), schedule
+        self.target = straight() / 20.0
+
+    def encode(self, batch, style):
+        return {"n": torch.zeros(style.shape[0], 1)}
+
+    @staticmethod
+    def repeat_cond(cond, k):
+        return {k2: v.repeat_interleave(k, 0) for k2, v in cond.items()}
+
+    def eps(self, x, t, cond):
+        a = self.schedule.alphas_cumprod[t].float()[:, None, None]
+        return (x - a.sqrt() * self.target) / (1 - a).sqrt()
+
+
+def _batch(agent_x=25.0, agent_v=-6.0):
+    B, N, T = 1, 2, 21
+    agents = torch.zeros(B, N, T, 8)
+    agents[:, 0, -1, :2] = torch.tensor([agent_x, 0.0])
+    agents[:, 0, -1, 4] = agent_v
+    agents[:, :, :, 2] = 1.0
+    ego = torch.zeros(B, T, 7)
+    ego[:, :, 2] = 1.0
+    ego[:, -1, 4] = 10.0
+    lanes = torch.zeros(B, 2, 20, 8)
+    lanes[:, :, :, 0] = torch.linspace(-10, 70, 20)
+    lanes[:, 1, :, 1] = 3.5
+    lanes[:, :, :, 2] = 1.0
+    attr = torch.zeros(B, 2, 6)
+    attr[:, :, 0] = 13.9
+    attr[:, 0, 1] = 1.0
+    return {"agents": agents, "agents_valid": torch.tensor([[True, False]]), "ego_hist": ego, "speed_limit": torch.tensor([13.9]),
+            "lanes": lanes, "lanes_valid": torch.ones(B, 2, dtype=torch.bool), "lanes_attr": attr, "style": torch.tensor([1])}
+
+
+@pytest.mark.parametrize("sampler", [SamplerSpec("ddim", 15), SamplerSpec("ddim", 50)])
+def test_guidance_lowers_collision_energy_with_a_vehicle_in_the_path(sampler):
+    sched = NoiseSchedule()
+    model = PathModel(sched)
+    b = _batch()
+    energies = {}
+    for mode in ("off", "dynamic"):
+        p = Planner(model, sched, PlannerConfig(num_candidates=4, sampler=sampler, guidance=GuidanceConfig(mode=mode)))
+        out = p.plan(b, seed=3)
+        from toolchain.planning.scene import scene_context
+        ctx = scene_context(b, b["style"], F).repeat(4)
+        energies[mode] = collision_energy(out.raw.view(4, F, 2), ctx).mean().item()
+        assert len(out.guidance_log) == len(sampler.build(sched).timesteps)
+    assert energies["dynamic"] < 0.8 * energies["off"], energies
+
+
+def test_feasibility_corrects_and_drops():
+    lim = FeasibilityLimits()
+    good = straight(1, 10.0)
+    traj, valid, corr = make_feasible(good, torch.tensor([10.0]), lim)
+    assert valid.all() and corr.item() < 1e-3
+    jump = good.clone()
+    jump[:, 10:] += torch.tensor([0.0, 30.0])            # a 30 m sideways teleport
+    nan = good.clone()
+    nan[0, 5, 0] = float("nan")
+    x = torch.cat([jump, nan])
+    traj, valid, corr = make_feasible(x, torch.tensor([10.0, 10.0]), lim)
+    assert not valid.any() and torch.isfinite(traj).all()
+
+
+def _check_feasible(plan, v0, lim=FeasibilityLimits()):
+    assert torch.isfinite(plan).all()
+    xy = plan[..., :2]
+    v = torch.cat([torch.full((plan.shape[0], 1), v0), speeds(xy)], 1)
+    a = torch.diff(v, dim=1) / 0.1
+    assert (a <= lim.a_max + 1e-3).all() and (a >= lim.a_min - 1e-3).all() and (v <= lim.v_max + 1e-3).all()
+
+
+def test_selection_falls_back_to_a_controlled_stop():
+    ctx = context(B=2)
+    K = 3
+    bad = torch.full((2 * K, F, 2), float("nan"))
+    traj, valid, _ = make_feasible(bad, ctx.repeat(K).ego_speed, FeasibilityLimits())
+    sel = select(traj, valid, ctx.repeat(K), ctx, K, SelectionConfig())
+    assert sel["fallback"].all() and (sel["choice"] == -1).all()
+    _check_feasible(sel["plan"], 10.0)
+    assert sel["plan"][:, -1, 0].max() < 10.0 ** 2 / (2 * 3.0) + 1e-3     # stops within v^2 / 2a
+
+
+def test_selection_prefers_the_collision_free_candidate():
+    ctx = context(agent_xy=(20.0, 0.0), agent_v=(0.0, 0.0))
+    through = straight(1, 10.0)
+    around = through.clone()
+    around[:, :, 1] = 3.5 * torch.clamp(torch.arange(F) / 15.0, max=1.0)
+    x = torch.cat([through, around])
+    traj, valid, _ = make_feasible(x, torch.tensor([10.0, 10.0]), FeasibilityLimits())
+    sel = select(traj, valid, ctx.repeat(2), ctx, 2, SelectionConfig())
+    assert int(sel["choice"]) == 1
+    base = select(traj, valid, ctx.repeat(2), ctx, 2, SelectionConfig(mode="base"))
+    assert int(base["choice"]) == 0
+
+
+def test_controlled_stop_from_standstill_is_finite():
+    ctx = context(ego_speed=0.0)
+    stop = controlled_stop(ctx, F, 3.0)
+    assert torch.isfinite(stop).all() and stop[..., :2].abs().max() < 1e-5
+
+
+def test_planner_is_deterministic_and_finite(dataset_dir):
+    from teacher.model import SDDPlanner
+    from teacher.train import model_config_for
+    from toolchain.dataset.loader import DriveDataset, read_manifest, read_normalization
+
+    torch.manual_seed(0)
+    cfg = model_config_for(read_manifest(dataset_dir), dict(d_model=32, heads=2, denoiser_layers=1))
+    m = SDDPlanner(cfg, read_normalization(dataset_dir)).eval()
+    b = next(DriveDataset(dataset_dir, "val").batches(3, shuffle=False))
+    p = Planner(m, NoiseSchedule(), PlannerConfig(num_candidates=4, sampler=SamplerSpec("ddim", 5)))
+    o1, o2 = p.plan(b, seed=7), p.plan(b, seed=7)
+    assert torch.equal(o1.plan, o2.plan) and torch.isfinite(o1.plan).all()
+    assert o1.plan.shape == (3, F, 3) and o1.candidates.shape == (3, 4, F, 3)
+    o3 = p.plan(b, seed=8)
+    assert not torch.equal(o1.raw, o3.raw)
+
+
+def test_benchmark_speed_respects_a_stopped_leader():
+    from toolchain.planning.guidance import desired_speed
+    from toolchain.planning.scene import scene_context
+
+    b = _batch(agent_x=12.0, agent_v=0.0)                    # a stopped car 12 m ahead
+    b["agents"][:, 0, -1, 6] = 4.5
+    b["ego_hist"][:, -1, 4] = 0.0
+    ctx = scene_context(b, torch.tensor([0]), F)               # aggressive: benchmark 1.1 x limit
+    x = straight(1, 3.0)
+    vd = desired_speed(x, ctx)
+    assert vd[0, 0] <= (12.0 - 4.5 / 2 - 4.8 / 2 - 2.0) / 0.1 + 1e-4
+    assert vd[0, -1] == 0.0                                    # by the end it must have stopped behind it

@@ -1,0 +1,181 @@
+"""Dynamic safety / speed guidance during denoising (paper sections IV-C3 to IV-C5).
+
+Energies on a trajectory X (metres, ego frame, F waypoints at 10 Hz):
+    E_collision = sum_k sum_i exp(-d_i(k)^2 / sigma_d^2),   sigma_d = 2.5 m            (IV-C4)
+      d_i(k): distance from waypoint k to agent i's *predicted* position at k (constant-velocity
+      extrapolation of its t0 state; logged futures are not available at inference)
+    E_speed = sum_k ((v_k - v_desired(t, k)) / v_limit)^2                                 (IV-C5)
+      v_desired(t, k): the style's benchmark factor(style) v_limit (1.1 / 1.0 / 0.85), lowered where
+      waypoint k would close in on the predicted leader or a red stop line nearer than the style's
+      time gap (1.0 / 1.5 / 2.0 s + 2 m): a benchmark speed that exists in traffic (our reading of
+      the paper's v_desired(t, k); a free-road benchmark pushes a queued ego into the car ahead)
+Weights, recomputed at every denoising step from the current estimate:
+    w_collision(t) = alpha(t) sum_i 1/(d_i + eps) max(0, v_rel,i / v_max,rel) exp(c / sigma_c),
+        alpha(t) = alpha_0 (1 + 0.8 t/T), alpha_0 = alpha_max / 1.8 (so alpha peaks at alpha_max = 1.2)
+        d_i = min_k d_i(k), v_rel,i = closing speed at the closest approach (both from the current
+        estimate), v_max,rel = the scene's largest closing speed, c = route curvature ahead
+    w_speed(t) = beta(t) min(1, |dv| / v_desired) (1 + gamma_rho exp(-rho / sigma_rho)),
+        beta(t) = beta_0 (1 - 0.6 t/T), beta_0 = beta_max = 2.5, dv = mean speed - v_desired,
+        rho = valid agents within 30 m
+    E = (w_c E_collision + w_s E_speed) / (w_c + w_s)                                   (IV-C6)
+    lambda(t) = 0.3 + 1.2 t / T                                                        (IV-C3)
+
+Where the gradient is applied (our choice, recorded in the README): the paper modifies the score,
+s~ = s - lambda(t) grad_{x_t} E. With E evaluated on the denoised estimate x0_hat and the model's
+Jacobian dropped (no backward pass through the network, which the INT8 deployable cannot afford),
+grad_{x_t} E = grad_{x0} E / sqrt(alpha_bar_t), and the induced change of x0_hat is
+(1 - alpha_bar_t)/alpha_bar_t * lambda grad E: 25,000 times the gradient at t = T - 1, which wipes
+out the prior. We apply the same lambda(t) to the denoised estimate instead, in the model's (whitened) trajectory
+coordinates z,
+    z0_hat <- z0_hat - lambda(t) * eta * (sqrt(alpha_bar_prev) - sqrt(alpha_bar_t)) * grad_z E,
+and continue the sampler from the corrected estimate (the eps consistent with it). The step weight
+sqrt(alpha_bar_prev) - sqrt(alpha_bar_t) sums to ~1 over any timestep list, so DDPM-1000 and
+DDIM-15 receive the same total guidance; eta sets its strength, and no waypoint moves more than
+`max_step` metres in one step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from toolchain.planning.scene import DT, SceneContext
+
+GUIDANCE_MODES = ("off", "fixed", "dynamic")
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    mode: str = "dynamic"          # off | fixed (Variant 2: w = 0.6 / 0.4) | dynamic
+    eta: float = 3.0               # step size in the model's trajectory space (per unit energy)
+    max_step: float = 5.0          # m: largest correction of one waypoint in one denoising step
+    sigma_d: float = 2.5           # m (IV-C4)
+    eps: float = 0.5               # m, in 1/(d_i + eps)
+    v_max_rel: float = 0.0         # m/s normalising the closing speed; 0 = the scene's largest closing speed
+    sigma_c: float = 0.05          # 1/m, curvature scale in exp(c / sigma_c)
+    alpha_max: float = 1.2         # the paper's optimum (Fig. weights ablation)
+    beta_max: float = 2.5
+    gamma_rho: float = 0.5         # the density term's gain
+    sigma_rho: float = 5.0         # agents
+    fixed_weights: tuple[float, float] = (0.6, 0.4)   # Variant 2 (Table V)
+
+    def __post_init__(self):
+        if self.mode not in GUIDANCE_MODES:
+            raise ValueError(f"guidance mode must be one of {GUIDANCE_MODES}, got {self.mode!r}")
+        if self.eta < 0 or self.max_step <= 0 or self.sigma_d <= 0:
+            raise ValueError("eta >= 0, max_step > 0 and sigma_d > 0 are required")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["fixed_weights"] = list(self.fixed_weights)
+        return d
+
+
+def lam(t: int, T: int) -> float:
+    """lambda(t) = 0.3 + 1.2 t / T (section IV-C3)."""
+    return 0.3 + 1.2 * t / T
+
+
+def speeds(x: torch.Tensor) -> torch.Tensor:
+    """(..., F, 2) waypoints after the origin -> (..., F) speeds (m/s)."""
+    prev = torch.cat([torch.zeros_like(x[..., :1, :]), x[..., :-1, :]], dim=-2)
+    return (x - prev).norm(dim=-1) / DT
+
+
+def agent_distances(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+    """(B, F, 2) plans vs (B, N, F, 2) predictions -> (B, N, F) distances, inf for invalid agents."""
+    d = (x[:, None] - ctx.agents_future).norm(dim=-1)
+    return torch.where(ctx.agents_valid[..., None], d, torch.full_like(d, float("inf")))
+
+
+def collision_energy(x: torch.Tensor, ctx: SceneContext, sigma_d: float = 2.5) -> torch.Tensor:
+    d = agent_distances(x, ctx)
+    return torch.exp(-(d**2) / sigma_d**2).sum(dim=(1, 2))
+
+
+def desired_speed(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+    """v_desired(t, k) (B, F): the style's benchmark speed factor(style) * v_limit, lowered where
+    reaching waypoint k at that speed would close in on the predicted leader (or a red stop line)
+    closer than the style's time gap. It depends on the current estimate x (hence on t) and is
+    treated as a constant when differentiating."""
+    with torch.no_grad():
+        prev = torch.cat([torch.zeros_like(x[..., :1, :]), x[..., :-1, :]], dim=-2)
+        room = (ctx.cap_x - prev[..., 0]) / DT
+        return torch.minimum(ctx.v_desired[:, None].expand_as(room), room.clamp(min=0.0))
+
+
+def speed_energy(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+    v = speeds(x)
+    return (((v - desired_speed(x, ctx)) / ctx.speed_limit[:, None]) ** 2).sum(-1)
+
+
+def closing_speed(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+    """(B, N) v_rel,i(t): the speed at which the current estimate x (B, F, 2) and agent i close in
+    on each other at their point of closest approach (positive = approaching). It depends on the
+    estimate, so a plan that drives into a stopped vehicle has a positive closing speed."""
+    d = agent_distances(x, ctx)                                              # (B, N, F)
+    k = d.argmin(-1)                                                         # (B, N)
+    prev = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], 1)
+    ego_v = (x - prev) / DT                                                  # (B, F, 2)
+    ev = ego_v.gather(1, k[..., None].expand(-1, -1, 2))                     # (B, N, 2)
+    ep = x.gather(1, k[..., None].expand(-1, -1, 2))
+    ap = ctx.agents_future.gather(2, k[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    los = ap - ep
+    los = los / los.norm(dim=-1, keepdim=True).clamp(min=1e-3)
+    return ((ev - ctx.agents_vel) * los).sum(-1)
+
+
+def weights(x: torch.Tensor, t: int, T: int, ctx: SceneContext, cfg: GuidanceConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(w_collision, w_speed) per scene at diffusion step t, from the current estimate x (metres)."""
+    if cfg.mode == "fixed":
+        B = x.shape[0]
+        return (torch.full((B,), cfg.fixed_weights[0], dtype=x.dtype, device=x.device),
+                torch.full((B,), cfg.fixed_weights[1], dtype=x.dtype, device=x.device))
+    alpha = cfg.alpha_max / 1.8 * (1 + 0.8 * t / T)
+    beta = cfg.beta_max * (1 - 0.6 * t / T)
+    d_min = agent_distances(x, ctx).amin(-1)                                   # (B, N), inf if invalid
+    v_rel = closing_speed(x, ctx)
+    if cfg.v_max_rel > 0:
+        v_max = torch.full_like(v_rel[:, :1], cfg.v_max_rel)
+    else:  # the scene's largest closing speed among valid agents (each scene normalised to [0, 1])
+        v_max = torch.where(ctx.agents_valid, v_rel, torch.zeros_like(v_rel)).amax(-1, keepdim=True).clamp(min=0.5)
+    approach = (v_rel / v_max).clamp(min=0, max=1)
+    term = torch.where(ctx.agents_valid, approach / (d_min + cfg.eps), torch.zeros_like(approach))
+    w_c = alpha * term.sum(-1) * torch.exp(ctx.curvature / cfg.sigma_c)
+    vd = desired_speed(x, ctx)
+    dv = (speeds(x) - vd).mean(-1)
+    w_s = beta * (dv.abs() / ctx.v_desired.clamp(min=0.1)).clamp(max=1.0) * (1 + cfg.gamma_rho * torch.exp(-ctx.density / cfg.sigma_rho))
+    return w_c, w_s
+
+
+def fused_energy(x: torch.Tensor, ctx: SceneContext, w_c: torch.Tensor, w_s: torch.Tensor, sigma_d: float) -> torch.Tensor:
+    total = (w_c + w_s).clamp(min=1e-9)
+    return (w_c * collision_energy(x, ctx, sigma_d) + w_s * speed_energy(x, ctx)) / total
+
+
+def guide(z0: torch.Tensor, to_metres, t: int, T: int, step_weight: float, ctx: SceneContext,
+          cfg: GuidanceConfig) -> tuple[torch.Tensor, dict]:
+    """Correct a denoised estimate z0 (model space) along -grad_z E(to_metres(z0)).
+
+    The step is taken in the model's trajectory space (whitened principal coordinates), so the
+    correction in metres is grad_X E preconditioned by the trajectories' covariance: it moves the
+    plan along directions real trajectories vary in (smooth changes of speed and path) rather than
+    waypoint by waypoint. Returns (corrected z0, log of this step)."""
+    with torch.no_grad():
+        x0_m = to_metres(z0)
+        w_c, w_s = weights(x0_m, t, T, ctx, cfg)
+        e_c = collision_energy(x0_m, ctx, cfg.sigma_d)
+        e_s = speed_energy(x0_m, ctx)
+    log = {"t": t, "lambda": lam(t, T), "w_collision": w_c, "w_speed": w_s, "E_collision": e_c, "E_speed": e_s}
+    if cfg.mode == "off" or cfg.eta == 0:
+        return z0, log
+    with torch.enable_grad():
+        z = z0.detach().requires_grad_(True)
+        energy = fused_energy(to_metres(z), ctx, w_c, w_s, cfg.sigma_d).sum()
+        (grad,) = torch.autograd.grad(energy, z)
+    dz = lam(t, T) * cfg.eta * step_weight * grad
+    with torch.no_grad():
+        moved = (to_metres(z0 - dz) - x0_m).norm(dim=-1).amax(-1)            # largest waypoint move (m)
+        scale = (cfg.max_step / moved.clamp(min=cfg.max_step)).reshape(-1, *([1] * (z0.dim() - 1)))
+    return z0 - dz * scale, log

@@ -1,0 +1,99 @@
+"""What guidance and selection need from a batch of samples, in metres in the ego frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+DT = 0.1  # s between waypoints (10 Hz)
+STYLE_SPEED_FACTOR = (1.1, 1.0, 0.85)  # v_desired / v_limit: aggressive (the paper's 1.1), normal, conservative
+STYLE_HEADWAY = (1.0, 1.5, 2.0)        # s: time gap each style keeps to a leader (human car-following range)
+STANDSTILL_GAP = 2.0                   # m
+CORRIDOR = 2.0                         # m: lateral half-width of the ego's path for leader detection
+EGO_LENGTH = 4.8                       # m, used for leader gaps (the log's vehicle size where known)
+
+
+@dataclass
+class SceneContext:
+    agents_future: torch.Tensor   # (B, N, F, 2) constant-velocity extrapolation of the agents' t0 states
+    agents_valid: torch.Tensor    # (B, N)
+    agents_pos: torch.Tensor      # (B, N, 2) at t0
+    agents_vel: torch.Tensor      # (B, N, 2) at t0
+    ego_speed: torch.Tensor       # (B,)
+    speed_limit: torch.Tensor     # (B,)
+    v_desired: torch.Tensor       # (B,)
+    curvature: torch.Tensor       # (B,) road curvature ahead on the route, 1/m
+    density: torch.Tensor         # (B,) valid agents within 30 m
+    route_path: torch.Tensor      # (B, P, 2) a route centreline ahead (for the fallback stop)
+    cap_x: torch.Tensor           # (B, F) farthest x the ego should reach at waypoint k: behind the
+                                  # predicted leader (or a red/yellow stop line) by the style's gap; inf if none
+
+    def repeat(self, k: int) -> "SceneContext":
+        return SceneContext(**{f: getattr(self, f).repeat_interleave(k, dim=0) for f in self.__dataclass_fields__})
+
+
+def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: int, speed_factor=STYLE_SPEED_FACTOR) -> SceneContext:
+    agents = batch["agents"]                     # (B, N, T, 8): x, y, cos, sin, vx, vy, l, w
+    pos = agents[:, :, -1, :2]
+    vel = agents[:, :, -1, 4:6]
+    valid = batch["agents_valid"]
+    steps = torch.arange(1, future + 1, dtype=pos.dtype, device=pos.device) * DT
+    fut = pos[:, :, None, :] + vel[:, :, None, :] * steps[None, None, :, None]      # predicted, not logged
+    limit = batch["speed_limit"].to(pos.dtype).clamp(min=1.0)
+    factor = torch.tensor(speed_factor, dtype=pos.dtype, device=pos.device)[style.long()]
+    dist = pos.norm(dim=-1)
+    density = ((dist < 30.0) & valid).sum(-1).to(pos.dtype)
+    curv, path = _route_geometry(batch)
+    ego_speed = batch["ego_hist"][:, -1, 4].to(pos.dtype).clamp(min=0.0)
+    headway = torch.tensor(STYLE_HEADWAY, dtype=pos.dtype, device=pos.device)[style.long()]
+    cap = _leader_cap(batch, fut, valid, headway, ego_speed, future)
+    return SceneContext(fut, valid, pos, vel, ego_speed, limit, factor * limit, curv, density, path, cap)
+
+
+def _leader_cap(batch, fut, valid, headway, ego_speed, future) -> torch.Tensor:
+    """(B, F) position limit along x from the nearest predicted agent in the ego's corridor ahead,
+    and from a red (or stoppable yellow) light's stop line in the corridor."""
+    agents = batch["agents"]
+    length = agents[:, :, -1, 6]
+    v_lead = agents[:, :, -1, 4].clamp(min=0.0)                                     # along ego x
+    in_corr = (fut[..., 1].abs() < CORRIDOR) & (fut[..., 0] > 0) & valid[..., None]
+    gap_needed = length[..., None] / 2 + EGO_LENGTH / 2 + STANDSTILL_GAP + headway[:, None, None] * v_lead[..., None]
+    cap_agents = torch.where(in_corr, fut[..., 0] - gap_needed, torch.full_like(fut[..., 0], float("inf"))).amin(1)
+    lights = batch.get("lights")
+    if lights is not None and "lights_valid" in batch:
+        x, y = lights[..., 0], lights[..., 1]
+        red, yellow = lights[..., 2] > 0.5, lights[..., 3] > 0.5
+        stoppable = ego_speed[:, None] ** 2 / (2 * 3.0) < x                         # yellow: stop if 3 m/s^2 suffices
+        stop = batch["lights_valid"] & (x > 0) & (y.abs() < CORRIDOR) & (red | (yellow & stoppable))
+        line = torch.where(stop, x - EGO_LENGTH / 2 - 0.5, torch.full_like(x, float("inf"))).amin(-1)
+        cap_agents = torch.minimum(cap_agents, line[:, None].expand(-1, future))
+    return cap_agents
+
+
+def _route_geometry(batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Curvature of the route ahead (max |kappa| of on-route lane pieces ahead within 60 m) and the
+    centreline of the on-route piece nearest the ego (straight ahead when there is none)."""
+    lanes = batch["lanes"]                        # (B, L, P, 8)
+    valid = batch["lanes_valid"]
+    on_route = batch["lanes_attr"][..., 1] > 0.5
+    c = lanes[..., :2]
+    B, L, P, _ = c.shape
+    d = c[:, :, 1:] - c[:, :, :-1]
+    ang = torch.atan2(d[..., 1], d[..., 0])
+    dang = torch.remainder(ang[:, :, 1:] - ang[:, :, :-1] + torch.pi, 2 * torch.pi) - torch.pi
+    ds = d.norm(dim=-1)[:, :, 1:].clamp(min=0.5)
+    kappa = (dang / ds).abs()                      # (B, L, P-2)
+    ahead = (c[:, :, 1:-1, 0] > 0) & (c[:, :, 1:-1].norm(dim=-1) < 60)
+    use = (valid & on_route)[:, :, None] & ahead
+    curv = torch.where(use, kappa, torch.zeros_like(kappa)).flatten(1).amax(1)
+    # the route piece whose centreline passes nearest the ego, aligned with its heading
+    heading_ok = lanes[..., 2] > 0.7               # cos of direction
+    dist = torch.where(heading_ok, c.norm(dim=-1), torch.full_like(c[..., 0], 1e6)).amin(-1)   # (B, L)
+    score = torch.where(valid & on_route, dist, torch.full_like(dist, 1e6))
+    best = score.argmin(1)
+    path = c[torch.arange(B), best]               # (B, P, 2)
+    has = score.gather(1, best[:, None])[:, 0] < 10.0
+    straight = torch.stack([torch.linspace(0, 60, P, device=c.device), torch.zeros(P, device=c.device)], -1)
+    path = torch.where(has[:, None, None], path, straight[None].expand(B, -1, -1))
+    return curv, path
