@@ -19,11 +19,17 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/python -c "import torch, numpy, mcap, cv2, rerun; print('environment ready: torch', torch.__version__)"
 	touch $(STAMP)
 
+RUN    ?= runs/default
+
 # The main job on the built-in default data: regenerate the embedded default drive logs from their
-# seed, then build the training dataset from them.
+# seed, build the training dataset, train the default teacher (continuing an interrupted run), report
+# what it does on the validation scenes, and plan over one held-out log.
 run: $(STAMP)
 	$(BIN)/sddt data synth --out $(DATA)/logs
 	$(BIN)/sddt data build $(DATA)/logs --out $(DATA)/dataset
+	$(BIN)/sddt train-teacher --data $(DATA)/dataset --out $(RUN)/teacher --preset default --resume
+	$(BIN)/python bench/teacher_report.py --model $(RUN)/teacher/model --data $(DATA)/dataset --out $(RUN)/teacher_report.json
+	$(BIN)/sddt plan --model $(RUN)/teacher/model --log $$($(BIN)/python -c "import json; m = json.load(open('$(DATA)/dataset/manifest.json')); print('$(DATA)/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -31,6 +37,9 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/bench_synth.py
 	$(BIN)/python bench/bench_loader.py
+	$(BIN)/python bench/bench_teacher.py train
+	$(BIN)/python bench/bench_teacher.py plan --model $(RUN)/teacher/model
+	$(BIN)/python bench/bench_teacher.py memory
 
 clean:
 	rm -rf $(VENV) data runs .pytest_cache .hypothesis

@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--sampler", default="ddim")
     ap.add_argument("--steps", type=int, default=15)
+    ap.add_argument("--out", default=None, help="also write the report to this JSON file (atomically)")
     a = ap.parse_args()
     torch.set_grad_enabled(False)
     model, meta = load_model(a.model)
@@ -104,6 +105,10 @@ def main() -> None:
         "fallback_rate": {m: mean(sum((acc[m][s]["fallback"] for s in STYLES), [])) for m in acc},
         "ade_fde_own_style": {"ade": mean(own["ade"]), "fde": mean(own["fde"])},
     }
+    if a.out:
+        from toolchain.atomic import write_json
+
+        write_json(a.out, report)
     print(json.dumps(report, indent=2))
 
 

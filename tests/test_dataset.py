@@ -100,10 +100,17 @@ def test_masking_rules(train):
 
 def test_normalization_from_train(dataset_dir, train, manifest):
     norm = read_normalization(dataset_dir, manifest)
-    assert set(norm) == {"ego_hist", "ego_future", "agents", "lanes", "lanes_attr", "lights"}
+    assert set(norm) == {"ego_hist", "ego_future", "agents", "lanes", "lanes_attr", "lights", "ego_future_pca"}
     fut = train.arrays["ego_future"].reshape(-1, 3)
     np.testing.assert_allclose(norm["ego_future"]["mean"], fut.mean(axis=0), rtol=1e-3, atol=1e-3)
     assert all(len(v["mean"]) == len(v["std"]) for v in norm.values())
+    # the trajectory whitening basis is orthonormal and whitens the train trajectories
+    pca = norm["ego_future_pca"]
+    U = np.asarray(pca["components"])
+    np.testing.assert_allclose(U.T @ U, np.eye(U.shape[0]), atol=1e-5)
+    z = ((train.arrays["ego_future"][..., :2].reshape(len(train), -1) - np.asarray(pca["mean"])) @ U) / np.asarray(pca["std"])
+    big = np.asarray(pca["std"]) > 0.01
+    np.testing.assert_allclose(z[:, big].std(axis=0), 1.0, rtol=0.02)
 
 
 def test_loader_batches_are_deterministic(train):

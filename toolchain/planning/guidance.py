@@ -59,10 +59,13 @@ class GuidanceConfig:
     gamma_rho: float = 0.5         # the density term's gain
     sigma_rho: float = 5.0         # agents
     fixed_weights: tuple[float, float] = (0.6, 0.4)   # Variant 2 (Table V)
+    weighting: str = "x0"          # x0 | score: the per-step weight of the correction (step_weight)
 
     def __post_init__(self):
         if self.mode not in GUIDANCE_MODES:
             raise ValueError(f"guidance mode must be one of {GUIDANCE_MODES}, got {self.mode!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"guidance weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         if self.eta < 0 or self.max_step <= 0 or self.sigma_d <= 0:
             raise ValueError("eta >= 0, max_step > 0 and sigma_d > 0 are required")
 
@@ -70,6 +73,24 @@ class GuidanceConfig:
         d = asdict(self)
         d["fixed_weights"] = list(self.fixed_weights)
         return d
+
+
+WEIGHTINGS = ("x0", "score")
+
+
+def step_weight(kind: str, a_t: float, a_prev: float) -> float:
+    """How much of the energy gradient reaches the denoised estimate at one step.
+
+    score: (1 - alpha_bar_t) / alpha_bar_t, the shift of x0_hat that the paper's score correction
+           s~ = s - lambda grad_{x_t} E induces when the model's Jacobian is dropped (large at high
+           noise, where it picks the mode; the `max_step` cap bounds it);
+    x0:    sqrt(alpha_bar_prev) - sqrt(alpha_bar_t), which sums to ~1 over any timestep list.
+    """
+    if kind == "score":
+        return (1.0 - a_t) / a_t
+    if kind == "x0":
+        return a_prev ** 0.5 - a_t ** 0.5
+    raise ValueError(f"unknown guidance weighting {kind!r} (choose from {WEIGHTINGS})")
 
 
 def lam(t: int, T: int) -> float:
@@ -111,19 +132,16 @@ def speed_energy(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
 
 
 def closing_speed(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
-    """(B, N) v_rel,i(t): the speed at which the current estimate x (B, F, 2) and agent i close in
-    on each other at their point of closest approach (positive = approaching). It depends on the
-    estimate, so a plan that drives into a stopped vehicle has a positive closing speed."""
+    """(B, N) v_rel,i(t): how fast the current estimate x (B, F, 2) and agent i's prediction close
+    in on each other as they reach their closest approach, -d(distance)/dt over the step before it
+    (positive = approaching). It depends on the estimate, so a plan that drives into a stopped
+    vehicle has a positive closing speed."""
     d = agent_distances(x, ctx)                                              # (B, N, F)
-    k = d.argmin(-1)                                                         # (B, N)
-    prev = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], 1)
-    ego_v = (x - prev) / DT                                                  # (B, F, 2)
-    ev = ego_v.gather(1, k[..., None].expand(-1, -1, 2))                     # (B, N, 2)
-    ep = x.gather(1, k[..., None].expand(-1, -1, 2))
-    ap = ctx.agents_future.gather(2, k[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
-    los = ap - ep
-    los = los / los.norm(dim=-1, keepdim=True).clamp(min=1e-3)
-    return ((ev - ctx.agents_vel) * los).sum(-1)
+    d0 = ctx.agents_pos.norm(dim=-1)                                         # distance at t0 (ego at the origin)
+    d_prev = torch.cat([d0[..., None], d[..., :-1]], -1)
+    k = d.argmin(-1, keepdim=True)
+    v = (d_prev.gather(-1, k) - d.gather(-1, k))[..., 0] / DT
+    return torch.where(ctx.agents_valid, v, torch.zeros_like(v))
 
 
 def weights(x: torch.Tensor, t: int, T: int, ctx: SceneContext, cfg: GuidanceConfig) -> tuple[torch.Tensor, torch.Tensor]:

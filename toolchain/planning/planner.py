@@ -14,7 +14,7 @@ import torch
 
 from toolchain.diffusion.samplers import SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
-from toolchain.planning.guidance import GuidanceConfig, guide
+from toolchain.planning.guidance import GuidanceConfig, guide, step_weight
 from toolchain.planning.scene import scene_context
 from toolchain.planning.selection import SelectionConfig, make_feasible, select
 
@@ -89,7 +89,7 @@ class Planner:
             if self.cfg.clip_x0 is not None:
                 x0 = x0.clamp(-self.cfg.clip_x0, self.cfg.clip_x0)
             x0, step_log = guide(x0, model.normalizer.traj_from_model, t, self.schedule.T,
-                                 a_prev ** 0.5 - a_t ** 0.5, ctx_k, self.cfg.guidance)
+                                 step_weight(self.cfg.guidance.weighting, a_t, a_prev), ctx_k, self.cfg.guidance)
             eps = (x - a_t ** 0.5 * x0) / (1 - a_t) ** 0.5
             noise = torch.randn(x.shape, generator=g).to(device)
             x, _ = sampler.step(eps, t, x, noise=noise)
