@@ -139,6 +139,9 @@ def cmd_train_teacher(args) -> int:
 
     model, tcfg = effective_config(args.preset, args.config, args.steps)
     s = train(args.data, args.out, model, tcfg, resume=args.resume, device=args.device, quiet=args.quiet)
+    if s["resumed_from"] >= s["steps"]:
+        _emit(args, s, f"already trained: {s['steps']} steps in {args.out} (loss {s['final_loss']}, val loss {s['val_loss']}); model: {s['model']}")
+        return EXIT_OK
     _emit(args, s, f"trained {s['steps']} steps ({s['parameters']} parameters) on {s['device']} x{s['processes']} in "
                    f"{s['wall_s']} s ({s['samples_per_s']} samples/s); loss {s['final_loss']}, val loss {s['val_loss']}; "
                    f"model: {s['model']}")
