@@ -27,6 +27,14 @@ from toolchain.planning.planner import Planner
 from toolchain.progress import Progress
 
 
+def _to_cpu(out):
+    for f in ("plan", "candidates", "valid", "choice", "fallback", "raw"):
+        setattr(out, f, getattr(out, f).cpu())
+    out.cost = {k: v.cpu() for k, v in out.cost.items()}
+    out.guidance_log = [{k: (v.cpu() if torch.is_tensor(v) else v) for k, v in s.items()} for s in out.guidance_log]
+    return out
+
+
 def _collate(samples: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
 
@@ -53,6 +61,7 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
     os.chmod(tmp, 0o666 & ~current_umask())
     spec = planner.cfg.sampler
     style_idx = STYLES.index(style)
+    device = next(iter(planner.model.parameters())).device
     n_fallback = 0
     speeds = []
     try:
@@ -75,9 +84,10 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
             with Progress(len(frames), "plan", unit="frame", quiet=quiet) as bar:
                 for start in range(0, len(frames), batch_frames):
                     chunk = frames[start:start + batch_frames]
-                    batch = _collate([ex.sample(fr) for fr in chunk])
-                    st = torch.full((len(chunk),), style_idx, dtype=torch.long)
+                    batch = {k: v.to(device) for k, v in _collate([ex.sample(fr) for fr in chunk]).items()}
+                    st = torch.full((len(chunk),), style_idx, dtype=torch.long, device=device)
                     out = planner.plan(batch, style=st, seed=seed + start)
+                    out = _to_cpu(out)
                     for j, fr in enumerate(chunk):
                         t = int(log.t_ns[fr])
                         origin, heading = log.ego[fr, :2], float(log.ego[fr, 2])
