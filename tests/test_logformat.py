@@ -61,7 +61,10 @@ def test_validator_agrees_with_reference_on_mutations(one_log):
     with open(one_log, "rb") as f:
         msgs = {}
         for sch, ch, m in make_reader(f).iter_messages():
-            msgs.setdefault(sch.name, json.loads(m.data))
+            obj = json.loads(m.data)
+            if sch.name == "sddt.TrackedObjects" and not obj["objects"]:
+                continue  # mutate a frame that has objects
+            msgs.setdefault(sch.name, obj)
     muts = [
         lambda m: m.pop(next(iter(m))),                       # drop a (required) key
         lambda m: m.__setitem__("timestamp_ns", "soon"),       # wrong type
@@ -79,8 +82,6 @@ def test_validator_agrees_with_reference_on_mutations(one_log):
     objs = msgs["sddt.TrackedObjects"]
     for field, value in (("confidence", 1.5), ("class", "tree"), ("track_id", 1.5)):
         m2 = json.loads(json.dumps(objs))
-        if not m2["objects"]:
-            pytest.skip("no objects in the first frame")
         m2["objects"][0][field] = value
         assert Validator(schema("sddt.TrackedObjects")).errors(m2)
         assert not jsonschema.Draft202012Validator(schema("sddt.TrackedObjects")).is_valid(m2)

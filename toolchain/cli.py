@@ -180,6 +180,11 @@ def cmd_plan(args) -> int:
 
 
 # ---- parser -----------------------------------------------------------------------------------------
+def common(q: argparse.ArgumentParser) -> None:
+    q.add_argument("--json", action="store_true", help="print one machine-readable JSON object on stdout")
+    q.add_argument("--quiet", action="store_true", help="no progress display")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sddt", description="Distil, quantize, validate and gate the SDD diffusion trajectory planner.")
     p.add_argument("--version", action="version", version=f"sddt {__version__}")
@@ -187,10 +192,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     data = sub.add_parser("data", help="drive logs and datasets", description="Drive logs (MCAP) and training datasets.")
     dsub = data.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
-
-    def common(q):
-        q.add_argument("--json", action="store_true", help="print one machine-readable JSON object on stdout")
-        q.add_argument("--quiet", action="store_true", help="no progress display")
 
     s = dsub.add_parser("synth", help="simulate traffic and write style-labelled drive logs",
                         description="Procedural traffic simulation (IDM + MOBIL, bicycle model) writing one MCAP drive log per "
@@ -233,6 +234,11 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print JSON on stdout")
     v.set_defaults(func=cmd_data_validate)
     _add_train_teacher(sub)
+    _add_plan(sub)
+    return p
+
+
+def _add_plan(sub) -> None:
     pl = sub.add_parser("plan", help="plan frame by frame over a drive log and write the plans to MCAP",
                         description="Run the planner (K candidates, sampler with dynamic guidance, feasibility "
                                     "post-processing, cost-based selection) at every frame of a drive log; writes "
@@ -249,10 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--every", type=_positive(int), default=1, help="plan every k-th frame (default 1)")
     pl.add_argument("--seed", type=int, default=0)
     pl.add_argument("--device", default=None, help="cpu or cuda")
-    pl.add_argument("--json", action="store_true")
-    pl.add_argument("--quiet", action="store_true")
+    common(pl)
     pl.set_defaults(func=cmd_plan)
-    return p
 
 
 def _add_train_teacher(sub) -> None:
@@ -268,8 +272,7 @@ def _add_train_teacher(sub) -> None:
     t.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
-    t.add_argument("--json", action="store_true", help="print the run summary as JSON")
-    t.add_argument("--quiet", action="store_true", help="no progress display")
+    common(t)
     t.set_defaults(func=cmd_train_teacher)
 
 
