@@ -103,6 +103,7 @@ def _memory_child(n: int, d: int, h: int, stride: int, batch: int) -> None:
            "lanes": torch.randn(batch, 32, 20, 8, generator=g), "lanes_attr": torch.randn(batch, 32, 6, generator=g),
            "lanes_valid": torch.ones(batch, 32, dtype=torch.bool), "lights": torch.randn(batch, 8, 6, generator=g),
            "lights_valid": torch.ones(batch, 8, dtype=torch.bool), "speed_limit": torch.ones(batch),
+           "route_path": torch.randn(batch, cfg.route_points, 2, generator=g),
            "pos_t0": torch.randn(batch, n + 1, 2, generator=g) * 30}
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with torch.no_grad():

@@ -1,1 +1,1 @@
-"""The compact student network and the distillation recipe. Built in the distillation issue (#5)."""
+"""The compact student: the SDD Planner family at a smaller size, distilled from the teacher."""

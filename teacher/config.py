@@ -22,6 +22,13 @@ class ModelConfig:
     gamma: float = 0.05           # section IV-B: temporal attenuation coefficient
     perception_range: float = 80.0  # m: pairwise distances beyond it count as infinite
     time_stride: int = 2          # the encoder reads every k-th history step (t0 always): 2 -> 5 Hz
+    ego_history: bool = False     # read the ego's past poses (False: only its current state, as in
+                                  # PlanTF; a planner that sees its own past copies it in closed loop)
+    ego_state: str = "speed"      # the ego's current state the encoder reads: "speed" (position, heading
+                                  # and speed) or "full" (+ acceleration and yaw rate, which a closed-loop
+                                  # planner copies back from its own controller)
+    route_token: bool = True      # a token (and a denoiser conditioning term) from the route centreline
+                                  # ahead: without it a CPU-sized teacher drives straight through curves
     # input shapes; they must match the dataset (checked when a model meets a dataset)
     history: int = 20             # past steps (the time axis has history + 1 entries)
     future: int = 50              # T_pred
@@ -29,12 +36,15 @@ class ModelConfig:
     max_lanes: int = 32
     lane_points: int = 20
     max_lights: int = 8
+    route_points: int = 16
 
     def __post_init__(self):
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by heads {self.heads}")
         if self.future % self.chunk:
             raise ValueError(f"future {self.future} must be divisible by chunk {self.chunk}")
+        if self.ego_state not in ("speed", "full"):
+            raise ValueError(f"ego_state must be 'speed' or 'full', got {self.ego_state!r}")
         if self.attention not in ATTENTION_VARIANTS:
             raise ValueError(f"attention must be one of {ATTENTION_VARIANTS}, got {self.attention!r}")
         if not 0 < self.kappa_init <= 1:
@@ -52,6 +62,10 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         names = {f.name for f in fields(cls)}
+        d = dict(d)
+        d.setdefault("ego_history", True)   # configs written before these fields existed read the ego's
+        d.setdefault("ego_state", "full")   # past and its full current state, and had no route token
+        d.setdefault("route_token", False)
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown model config keys {sorted(unknown)}")
@@ -63,4 +77,4 @@ class ModelConfig:
         return self.history // self.time_stride + 1
 
     def input_shapes(self) -> dict:
-        return {k: getattr(self, k) for k in ("history", "future", "max_agents", "max_lanes", "lane_points", "max_lights")}
+        return {k: getattr(self, k) for k in ("history", "future", "max_agents", "max_lanes", "lane_points", "max_lights", "route_points")}

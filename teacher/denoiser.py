@@ -45,6 +45,7 @@ class Denoiser(nn.Module):
         self.t_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
         self.z_proj = nn.Linear(D, D)
         self.style_proj = nn.Linear(D, D)
+        self.route_proj = nn.Linear(D, D) if cfg.route_token else None   # the route ahead, straight into adaLN
         self.blocks = nn.ModuleList(AdaLNBlock(D, cfg.heads) for _ in range(cfg.denoiser_layers))
         self.final_norm = nn.LayerNorm(D, elementwise_affine=False)
         self.final_ada = nn.Linear(D, 2 * D)
@@ -58,6 +59,8 @@ class Denoiser(nn.Module):
         B, F, _ = x_t.shape
         h = self.in_proj(x_t.reshape(B, self.n_tok, 2 * self.chunk)) + self.pos
         c = self.t_mlp(sinusoidal(t, self.cfg.d_model)) + self.z_proj(cond["z_pool"]) + self.style_proj(cond["style_emb"])
+        if self.route_proj is not None:
+            c = c + self.route_proj(cond["route_emb"])
         for blk in self.blocks:
             h = blk(h, c, cond["z"], cond["z_valid"])
         shift, scale = self.final_ada(nn.functional.silu(c))[:, None].chunk(2, dim=-1)

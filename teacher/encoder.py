@@ -167,7 +167,9 @@ class StyleAwareEncoder(nn.Module):
         self.lane_out = _mlp(D + 6, D, D)
         self.light_in = _mlp(6, D, D)
         self.limit_in = _mlp(1, D, D)
-        self.type_emb = nn.Embedding(5, D)                  # participant, lane, light, limit, style
+        self.type_emb = nn.Embedding(6 if cfg.route_token else 5, D)   # participant, lane, light, limit, style, route
+        if cfg.route_token:
+            self.route_in = _mlp(2 * cfg.route_points, D, D)
         self.style_emb = nn.Embedding(3, D)                 # e_S: aggressive, normal, conservative
         self.fusion = nn.ModuleList(TransformerLayer(D, cfg.heads) for _ in range(cfg.fusion_layers))
         self.out_norm = nn.LayerNorm(D)
@@ -201,12 +203,20 @@ class StyleAwareEncoder(nn.Module):
         limit = self.limit_in(inp["speed_limit"][:, None, None])                                           # (B, 1, D)
         e_s = self.style_emb(style.long())                                                                 # (B, D)
         te = self.type_emb.weight
-        tokens = torch.cat([tok + te[0], lanes + te[1], lights + te[2], limit + te[3], (e_s + te[4])[:, None]], 1)
+        parts = [tok + te[0], lanes + te[1], lights + te[2], limit + te[3], (e_s + te[4])[:, None]]
+        route = None
+        if self.cfg.route_token:
+            route = self.route_in(inp["route_path"].flatten(1))                                           # (B, D)
+            parts.append((route + te[5])[:, None])
+        tokens = torch.cat(parts, 1)
         tokens = tokens + e_s[:, None]                                   # style fused into every token
         tvalid = torch.cat([valid, inp["lanes_valid"], inp["lights_valid"],
-                            torch.ones(B, 2, dtype=torch.bool, device=ego.device)], 1)
+                            torch.ones(B, len(parts) - 3, dtype=torch.bool, device=ego.device)], 1)
         for blk in self.fusion:
             tokens = blk(tokens, tvalid)
         z = self.out_norm(tokens) * tvalid[..., None].float()
         zpool = z.sum(1) / tvalid.float().sum(1, keepdim=True)
-        return {"z": z, "z_valid": tvalid, "z_pool": zpool, "style_emb": e_s}
+        out = {"z": z, "z_valid": tvalid, "z_pool": zpool, "style_emb": e_s}
+        if route is not None:
+            out["route_emb"] = route
+        return out

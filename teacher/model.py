@@ -16,6 +16,7 @@ from teacher.config import ModelConfig
 from teacher.denoiser import Denoiser
 from teacher.encoder import StyleAwareEncoder
 
+ROUTE_SCALE = 20.0  # m: the route path's fixed normalisation
 NORM_KEYS = ("ego_hist", "agents", "lanes", "lanes_attr", "lights", "ego_future")
 
 
@@ -25,6 +26,8 @@ class Normalizer(nn.Module):
     def __init__(self, stats: dict | None, cfg: ModelConfig):
         super().__init__()
         self.time_stride = cfg.time_stride
+        self.ego_history = cfg.ego_history
+        self.ego_speed_only = cfg.ego_state == "speed"
         dims = {"ego_hist": 7, "agents": 8, "lanes": 8, "lanes_attr": 6, "lights": 6, "ego_future": 3}
         for k in NORM_KEYS:
             mean = torch.zeros(dims[k]) if stats is None else torch.tensor(stats[k]["mean"], dtype=torch.float32)
@@ -57,12 +60,20 @@ class Normalizer(nn.Module):
         T = batch["ego_hist"].shape[1]
         k = self.time_stride
         steps = torch.arange(T - 1, -1, -k, device=batch["ego_hist"].device).flip(0)   # ..., t0 - k, t0
-        batch = dict(batch, ego_hist=batch["ego_hist"][:, steps], ego_hist_mask=batch["ego_hist_mask"][:, steps],
+        ego_hist, ego_mask = batch["ego_hist"][:, steps], batch["ego_hist_mask"][:, steps]
+        if not self.ego_history:   # only the current state (speed, acceleration, yaw rate) at t0
+            keep = torch.zeros_like(ego_mask)
+            keep[:, -1] = True
+            ego_mask = ego_mask & keep
+        batch = dict(batch, ego_hist=ego_hist, ego_hist_mask=ego_mask,
                      agents=batch["agents"][:, :, steps], agents_mask=batch["agents_mask"][:, :, steps])
         lanes_valid = batch["lanes_valid"]
         pos = torch.cat([torch.zeros_like(batch["agents"][:, :1, -1, :2]), batch["agents"][:, :, -1, :2]], 1)
+        ego = self._n(batch["ego_hist"], "ego_hist", batch["ego_hist_mask"])
+        if self.ego_speed_only:    # acceleration and yaw rate at their train means: the planner cannot copy them
+            ego = torch.cat([ego[..., :5], torch.zeros_like(ego[..., 5:])], -1)
         return {
-            "ego_hist": self._n(batch["ego_hist"], "ego_hist", batch["ego_hist_mask"]),
+            "ego_hist": ego,
             "ego_hist_mask": batch["ego_hist_mask"],
             "agents": self._n(batch["agents"], "agents", batch["agents_mask"]),
             "agents_mask": batch["agents_mask"],
@@ -74,6 +85,7 @@ class Normalizer(nn.Module):
             "lights": self._n(batch["lights"], "lights", batch["lights_valid"]),
             "lights_valid": batch["lights_valid"],
             "speed_limit": batch["speed_limit"].float() / 15.0,
+            **({"route_path": batch["route_path"].float() / ROUTE_SCALE} if "route_path" in batch else {}),
             "pos_t0": pos,
         }
 

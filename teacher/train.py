@@ -11,27 +11,20 @@ gradients, which gives the single-process result for the same global batch.
 
 from __future__ import annotations
 
-import json
-import math
-import os
-import time
 import tomllib
 from dataclasses import asdict, dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
 import torch
-from torch import nn
 
 from teacher.config import ModelConfig
 from teacher.model import SDDPlanner
-from toolchain.atomic import write_json
-from toolchain.checkpoint import load_into, load_tensors, read_meta, save_checkpoint
+from toolchain.checkpoint import load_into, load_tensors, read_meta
 from toolchain.dataset.loader import DriveDataset, read_manifest, read_normalization
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
 from toolchain.errors import InputError
-from toolchain.progress import Progress
+from toolchain.training import batch_indices, fit, lr_at, setup_device, to_device  # noqa: F401  (re-exported)
 
 PRESETS = ("smoke", "default", "paper")
 
@@ -54,6 +47,13 @@ class TrainConfig:
     keep_checkpoints: int = 2
     log_every: int = 50
     seed: int = 0
+    # Ego-pose perturbation (recovery augmentation): with this probability a sample's frame is moved
+    # sideways by N(0, lateral) m and turned by N(0, heading) rad, and the target converges from the
+    # moved pose back onto the expert's path within `perturb_blend_s` seconds.
+    perturb_prob: float = 0.5
+    perturb_lateral: float = 0.8
+    perturb_heading: float = 0.08
+    perturb_blend_s: float = 3.0
 
     def __post_init__(self):
         if self.batch_size < 1 or self.noise_per_sample < 1 or self.steps < 1:
@@ -116,6 +116,10 @@ def model_config_for(dataset_manifest: dict, overrides: dict) -> ModelConfig:
     f = dataset_manifest["config"]["features"]
     shapes = {"history": f["history"], "future": f["future"], "max_agents": f["max_agents"],
               "max_lanes": f["max_lanes"], "lane_points": f["lane_points"], "max_lights": f["max_lights"]}
+    if "route_points" in f:
+        shapes["route_points"] = f["route_points"]
+    elif overrides.get("route_token", True):
+        raise InputError(None, "the dataset has no route_path (built by an older sddt); rebuild it with `sddt data build`")
     clash = {k for k in shapes if k in overrides and overrides[k] != shapes[k]}
     if clash:
         raise InputError(None, f"model shapes {sorted(clash)} differ from the dataset's; rebuild the dataset "
@@ -126,73 +130,70 @@ def model_config_for(dataset_manifest: dict, overrides: dict) -> ModelConfig:
         raise InputError(None, str(e)) from None
 
 
-# ---- distributed ---------------------------------------------------------------------------------
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: torch.device) -> Dist:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist()
-    import torch.distributed as dist
-
-    backend = "nccl" if device.type == "cuda" else "gloo"
-    if not dist.is_initialized():
-        dist.init_process_group(backend=backend)
-    return Dist(rank=dist.get_rank(), world=dist.get_world_size(), local_rank=int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def _allreduce_grads(model: nn.Module, d: Dist) -> None:
-    """Average gradients over processes (what DDP does; explicit so the order is fixed)."""
-    if d.world == 1:
-        return
-    import torch.distributed as dist
-
-    grads = [p.grad for p in model.parameters() if p.grad is not None]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= d.world
-    off = 0
-    for g in grads:
-        n = g.numel()
-        g.copy_(flat[off:off + n].view_as(g))
-        off += n
-
-
 # ---- the recipe ----------------------------------------------------------------------------------
-def lr_at(step: int, cfg: TrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    span = max(cfg.steps - cfg.warmup_steps, 1)
-    q = min((step - cfg.warmup_steps) / span, 1.0)
-    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * q)))
-
-
-def batch_indices(step: int, n: int, batch: int, seed: int) -> np.ndarray:
-    """The global batch of a step: consecutive entries of per-epoch seeded permutations."""
-    start = step * batch
-    out = []
-    while len(out) < batch:
-        pos = start + len(out)
-        epoch, k = divmod(pos, n)
-        perm = np.random.default_rng([seed, epoch]).permutation(n)
-        out.extend(perm[k:k + batch - len(out)].tolist())
-    return np.asarray(out, dtype=np.int64)
-
-
 def step_noise(step: int, seed: int, count: int, T: int, future: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(step))
     t = torch.randint(0, T, (count,), generator=g)
     eps = torch.randn(count, future, 2, generator=g)
     return t, eps
+
+
+def _rigid(xy: torch.Tensor, dy: torch.Tensor, dh: torch.Tensor) -> torch.Tensor:
+    """Points (B, ..., 2) of the old ego frame in a frame moved by (0, dy) and turned by dh."""
+    shape = (-1,) + (1,) * (xy.dim() - 2)
+    c, s = torch.cos(dh).view(shape), torch.sin(dh).view(shape)
+    x, y = xy[..., 0], xy[..., 1] - dy.view(shape)
+    return torch.stack([c * x + s * y, -s * x + c * y], -1)
+
+
+def _turn(cs: torch.Tensor, dh: torch.Tensor) -> torch.Tensor:
+    """(cos, sin) or velocity vectors (B, ..., 2) turned by -dh."""
+    return _rigid(cs, torch.zeros_like(dh), dh)
+
+
+def perturb_batch(batch: dict, gen: torch.Generator, cfg: TrainConfig) -> dict:
+    """Recovery augmentation (see TrainConfig): re-express every input of a perturbed sample in the
+    moved frame and bend the target back onto the expert's path."""
+    B = batch["style"].shape[0]
+    pick = torch.rand(B, generator=gen) < cfg.perturb_prob
+    dy = torch.randn(B, generator=gen) * cfg.perturb_lateral * pick
+    dh = torch.randn(B, generator=gen) * cfg.perturb_heading * pick
+    return apply_perturbation(batch, dy, dh, cfg.perturb_blend_s)
+
+
+def apply_perturbation(batch: dict, dy: torch.Tensor, dh: torch.Tensor, blend_s: float) -> dict:
+    """Move each sample's frame sideways by dy (m) and turn it by dh (rad); (0, 0) leaves a sample
+    unchanged."""
+    B = batch["style"].shape[0]
+    pick = (dy != 0) | (dh != 0)
+    out = dict(batch)
+    eh = batch["ego_hist"].clone()
+    eh[..., 0:2], eh[..., 2:4] = _rigid(eh[..., 0:2], dy, dh), _turn(eh[..., 2:4], dh)
+    ag = batch["agents"].clone()
+    ag[..., 0:2], ag[..., 2:4], ag[..., 4:6] = _rigid(ag[..., 0:2], dy, dh), _turn(ag[..., 2:4], dh), _turn(ag[..., 4:6], dh)
+    ag = ag * batch["agents_mask"][..., None]
+    ln = batch["lanes"].clone()
+    for a, b in ((0, 2), (4, 6), (6, 8)):
+        ln[..., a:b] = _rigid(ln[..., a:b], dy, dh)
+    ln[..., 2:4] = _turn(ln[..., 2:4], dh)
+    ln = ln * batch["lanes_valid"][..., None, None]
+    li = batch["lights"].clone()
+    li[..., 0:2] = _rigid(li[..., 0:2], dy, dh) * batch["lights_valid"][..., None]
+    fut = batch["ego_future"].clone()
+    xy = _rigid(fut[..., 0:2], dy, dh)
+    start = _rigid(torch.zeros(B, 1, 2), dy, dh)                     # the expert's t0 pose, seen from the moved frame
+    F = fut.shape[1]
+    t = torch.arange(1, F + 1, dtype=fut.dtype) * 0.1
+    u = (t / blend_s).clamp(max=1.0)
+    w = 1 - u * u * (3 - 2 * u)                                      # 1 -> 0, smooth
+    xy = xy - w[None, :, None] * start
+    d = torch.diff(torch.cat([torch.zeros(B, 1, 2), xy], 1), dim=1)
+    fut[..., 2] = torch.where(pick[:, None], torch.atan2(d[..., 1], d[..., 0]), fut[..., 2])
+    fut[..., 0:2] = xy
+    out.update(ego_hist=eh, agents=ag, lanes=ln, lights=li, ego_future=fut)
+    if "route_path" in batch:
+        out["route_path"] = _rigid(batch["route_path"], dy, dh)
+    return out
 
 
 def diffusion_loss(model: SDDPlanner, schedule: NoiseSchedule, batch: dict, t: torch.Tensor, eps: torch.Tensor,
@@ -204,38 +205,20 @@ def diffusion_loss(model: SDDPlanner, schedule: NoiseSchedule, batch: dict, t: t
     return (model.eps(x_t, t, cond) - eps).pow(2).mean()
 
 
-def _to(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device) for k, v in batch.items()}
-
-
-def _optim_state(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    sd = opt.state_dict()
-    out = {}
-    for i, st in sd["state"].items():
-        for k, v in st.items():
-            out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def _load_optim_state(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for key, v in tensors.items():
-        i, k = key.split(".", 1)
-        state.setdefault(int(i), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
-
-
 def build_model(meta: dict) -> SDDPlanner:
     return SDDPlanner(ModelConfig.from_dict(meta["model_config"]), meta["normalization"])
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[SDDPlanner, dict]:
-    """A trained model (EMA weights) from a checkpoint directory, verified."""
+MODEL_KINDS = ("sdd-teacher", "sdd-student")
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu", kinds: tuple[str, ...] = MODEL_KINDS) -> tuple[SDDPlanner, dict]:
+    """A trained model (EMA weights) from a checkpoint directory, verified: the teacher or a
+    distilled student (the same family, so both plan through the same planner)."""
     meta = read_meta(path)
-    if meta.get("kind") != "sdd-teacher":
-        raise InputError(path, f"checkpoint kind {meta.get('kind')!r} is not an SDD teacher")
+    if meta.get("kind") not in kinds:
+        what = " or ".join(k.replace("sdd-", "an SDD ") for k in kinds)
+        raise InputError(path, f"checkpoint kind {meta.get('kind')!r} is not {what}")
     try:
         model = build_model(meta)
     except (KeyError, TypeError, ValueError) as e:
@@ -246,15 +229,9 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[SD
 
 def train(data_dir: str | Path, out_dir: str | Path, model_overrides: dict, cfg: TrainConfig, resume: bool = False,
           device: str | None = None, quiet: bool = False, schedule_cfg: ScheduleConfig = ScheduleConfig()) -> dict:
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    dist_info = init_distributed(dev)
-    if dev.type == "cuda" and dist_info.world > 1:
-        dev = torch.device("cuda", dist_info.local_rank)
-    if dev.type == "cpu":
-        torch.use_deterministic_algorithms(True)
+    dev, dist_info = setup_device(device)
     if cfg.batch_size % dist_info.world:
         raise InputError(None, f"batch_size {cfg.batch_size} is not divisible by {dist_info.world} processes")
-    out = Path(out_dir)
     manifest = read_manifest(data_dir)
     norm = read_normalization(data_dir, manifest)
     mcfg = model_config_for(manifest, model_overrides)
@@ -265,131 +242,54 @@ def train(data_dir: str | Path, out_dir: str | Path, model_overrides: dict, cfg:
     schedule = NoiseSchedule(schedule_cfg)
     torch.manual_seed(cfg.seed)
     model = SDDPlanner(mcfg, norm).to(dev)
-    ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    decay_params = [p for n, p in model.named_parameters() if p.ndim >= 2]
-    other_params = [p for n, p in model.named_parameters() if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay_params, "weight_decay": cfg.weight_decay},
-                             {"params": other_params, "weight_decay": 0.0}], lr=cfg.lr, betas=cfg.betas)
-    ckpt_root = out / "checkpoints"
-    start, history = 0, []
-    latest = ckpt_root / "latest.json"
-    if resume and latest.exists():
-        ck = ckpt_root / json.loads(latest.read_text())["checkpoint"]
-        meta = read_meta(ck)
-        if meta["model_config"] != mcfg.to_dict() or meta["train_config"] != cfg.to_dict():
-            raise InputError(ck, "the run's configuration differs from the one being resumed; use another --out or the same preset")
-        st = load_tensors(ck, "train_state", meta)
-        load_into(model, {k[len("w."):]: v.to(dev) for k, v in st.items() if k.startswith("w.")}, ck)
-        ema = {k[len("ema."):]: v.to(dev) for k, v in st.items() if k.startswith("ema.")}
-        _load_optim_state(opt, {k[len("opt."):]: v.to(dev) for k, v in st.items() if k.startswith("opt.")})
-        start, history = int(meta["step"]), list(meta.get("history", []))
-    elif resume and not quiet and dist_info.main:
-        print(f"sddt: no checkpoint in {ckpt_root}; starting from scratch")
-
-    def checkpoint(step: int, final: bool = False) -> None:
-        if not dist_info.main:
-            return
-        meta = {"kind": "sdd-teacher", "step": step, "model_config": mcfg.to_dict(), "train_config": cfg.to_dict(),
-                "schedule": schedule_cfg.to_dict(), "normalization": norm, "history": history,
-                "features": manifest["config"]["features"],
-                "dataset": {"path": str(Path(data_dir)), "manifest_sha256": _sha_manifest(data_dir)}}
-        name = f"step-{step:07d}"
-        state = {**{f"w.{k}": v for k, v in model.state_dict().items()}, **{f"ema.{k}": v for k, v in ema.items()},
-                 **{f"opt.{k}": v for k, v in _optim_state(opt).items()}}
-        save_checkpoint(ckpt_root / name, meta, {"model": ema, "train_state": state})
-        write_json(latest, {"checkpoint": name, "step": step})
-        olds = sorted(p for p in ckpt_root.glob("step-*") if p.name != name)
-        for p in olds[: max(len(olds) - (cfg.keep_checkpoints - 1), 0)]:
-            _rmtree(p)
-        if final:
-            save_checkpoint(out / "model", meta, {"model": ema})
-
-    def val_loss() -> float:
-        if len(val_ds) == 0:
-            return float("nan")
-        backup = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        model.load_state_dict(ema)
-        model.eval()
-        total, count = 0.0, 0
-        with torch.no_grad():
-            for i, b in enumerate(val_ds.batches(cfg.batch_size, shuffle=False)):
-                if i >= cfg.val_batches:
-                    break
-                n = b["style"].shape[0]
-                t, eps = step_noise(10**9 + i, cfg.seed, n, schedule.T, mcfg.future)
-                total += float(diffusion_loss(model, schedule, _to(b, dev), t.to(dev), eps.to(dev), 1)) * n
-                count += n
-        model.load_state_dict(backup)
-        model.train()
-        return total / max(count, 1)
-
+    meta = {"kind": "sdd-teacher", "model_config": mcfg.to_dict(), "train_config": cfg.to_dict(),
+            "schedule": schedule_cfg.to_dict(), "normalization": norm, "features": manifest["config"]["features"],
+            "dataset": {"path": str(Path(data_dir)), "manifest_sha256": _sha_manifest(data_dir)}}
     per_rank = cfg.batch_size // dist_info.world
     lo = dist_info.rank * per_rank
     reps = cfg.noise_per_sample
-    model.train()
-    t_start = time.perf_counter()
-    loss_acc, n_acc, last_val = 0.0, 0, float("nan")
-    with Progress(cfg.steps - start, "train-teacher", unit="step", quiet=quiet or not dist_info.main) as bar:
-        for step in range(start, cfg.steps):
-            idx = batch_indices(step, len(train_ds), cfg.batch_size, cfg.seed)[lo:lo + per_rank]
-            batch = _to(train_ds.gather(idx), dev)
-            t, eps = step_noise(step, cfg.seed, cfg.batch_size * reps, schedule.T, mcfg.future)
-            t, eps = t[lo * reps:(lo + per_rank) * reps].to(dev), eps[lo * reps:(lo + per_rank) * reps].to(dev)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step, cfg)
-            loss = diffusion_loss(model, schedule, batch, t, eps, reps)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            _allreduce_grads(model, dist_info)
-            gnorm = float(nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-            opt.step()
-            with torch.no_grad():
-                # EMA with the usual warm-up (decay grows as (1 + s) / (10 + s) until ema_decay),
-                # so early checkpoints are not dominated by the initial weights
-                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
-                for k, v in model.state_dict().items():
-                    if v.dtype.is_floating_point:
-                        ema[k].mul_(decay).add_(v.detach(), alpha=1 - decay)
-                    else:
-                        ema[k].copy_(v)
-            loss_acc += float(loss.detach())
-            n_acc += 1
-            done = step + 1
-            if done % cfg.log_every == 0 or done == cfg.steps:
-                history.append({"step": done, "loss": round(loss_acc / n_acc, 6), "lr": lr_at(step, cfg), "grad_norm": round(gnorm, 4)})
-                loss_acc, n_acc = 0.0, 0
-            if done % cfg.val_every == 0 or done == cfg.steps:
-                last_val = val_loss()
-                history.append({"step": done, "val_loss": round(last_val, 6)})
-            elapsed = time.perf_counter() - t_start
-            bar.update(1, loss=float(loss.detach()), val=last_val, samples_per_s=round((done - start) * cfg.batch_size / elapsed, 1))
-            if done % cfg.ckpt_every == 0 or done == cfg.steps:
-                checkpoint(done, final=done == cfg.steps)
-    wall = time.perf_counter() - t_start
-    summary = {"out": str(out), "steps": cfg.steps, "resumed_from": start, "wall_s": round(wall, 1),
-               "samples_per_s": round((cfg.steps - start) * cfg.batch_size / max(wall, 1e-9), 1),
-               "final_loss": next((h["loss"] for h in reversed(history) if "loss" in h), None),
-               "val_loss": next((h["val_loss"] for h in reversed(history) if "val_loss" in h), None),
-               "processes": dist_info.world, "device": str(dev), "model": str(out / "model"),
-               "parameters": sum(p.numel() for p in model.parameters())}
-    if dist_info.world > 1:
-        import torch.distributed as dist
 
-        dist.barrier()
-        dist.destroy_process_group()
-    return summary
+    def loss_fn(step: int) -> torch.Tensor:
+        batch = train_batch(train_ds, step, cfg)
+        batch = to_device({k: v[lo:lo + per_rank] for k, v in batch.items()}, dev)
+        t, eps = step_noise(step, cfg.seed, cfg.batch_size * reps, schedule.T, mcfg.future)
+        t, eps = t[lo * reps:(lo + per_rank) * reps].to(dev), eps[lo * reps:(lo + per_rank) * reps].to(dev)
+        return diffusion_loss(model, schedule, batch, t, eps, reps)
+
+    def val_fn() -> float:
+        return validation_loss(model, schedule, val_ds, cfg, dev)
+
+    return fit(out=out_dir, model=model, cfg=cfg, meta=meta, loss_fn=loss_fn, val_fn=val_fn, dist_info=dist_info,
+               dev=dev, resume=resume, quiet=quiet, label="train-teacher")
+
+
+def train_batch(train_ds: DriveDataset, step: int, cfg: TrainConfig) -> dict:
+    """The global batch of a step, with the recovery augmentation applied (seeded by the step)."""
+    batch = train_ds.gather(batch_indices(step, len(train_ds), cfg.batch_size, cfg.seed))
+    if cfg.perturb_prob > 0:
+        batch = perturb_batch(batch, torch.Generator().manual_seed(int(cfg.seed) * 7_000_003 + step), cfg)
+    return batch
+
+
+def validation_loss(model: SDDPlanner, schedule: NoiseSchedule, val_ds: DriveDataset, cfg: TrainConfig, dev) -> float:
+    """L_diff on the first `val_batches` val batches with fixed noise (one draw per sample)."""
+    if len(val_ds) == 0:
+        return float("nan")
+    total, count = 0.0, 0
+    for i, b in enumerate(val_ds.batches(cfg.batch_size, shuffle=False)):
+        if i >= cfg.val_batches:
+            break
+        n = b["style"].shape[0]
+        t, eps = step_noise(10**9 + i, cfg.seed, n, schedule.T, model.cfg.future)
+        total += float(diffusion_loss(model, schedule, to_device(b, dev), t.to(dev), eps.to(dev), 1)) * n
+        count += n
+    return total / max(count, 1)
 
 
 def _sha_manifest(data_dir) -> str:
     from toolchain.atomic import sha256_file
 
     return sha256_file(Path(data_dir) / "manifest.json")
-
-
-def _rmtree(p: Path) -> None:
-    import shutil
-
-    shutil.rmtree(p, ignore_errors=True)
 
 
 def effective_config(preset: str | None, config_path: str | None, steps: int | None) -> tuple[dict, TrainConfig]:

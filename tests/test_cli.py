@@ -24,7 +24,7 @@ def sddt(*args, check=True):
 
 
 @pytest.mark.parametrize("argv", [[], ["data"], ["data", "synth"], ["data", "build"], ["data", "inspect"], ["data", "validate"],
-                                  ["train-teacher"], ["plan"]])
+                                  ["train-teacher"], ["distill"], ["plan"], ["evaluate"]])
 def test_help_everywhere(argv):
     r = sddt(*argv, "--help")
     assert "usage: sddt" in r.stdout
@@ -96,3 +96,33 @@ def test_plan_writes_plans_the_stock_reader_reads(smoke_run, one_log, tmp_path):
     assert bad.returncode == 2 and "unknown style" in bad.stderr and not (tmp_path / "x.mcap").exists()
     bad = sddt("plan", "--model", tmp_path, "--log", one_log, "--style", "normal", "--out", tmp_path / "x.mcap", check=False)
     assert bad.returncode == 2 and "not a checkpoint" in bad.stderr
+
+
+def test_distill_then_evaluate_teacher_and_student_side_by_side(smoke_run, dataset_dir, tmp_path):
+    out_dir, _, _ = smoke_run
+    run = tmp_path / "student"
+    r = sddt("distill", "--teacher", out_dir / "model", "--data", dataset_dir, "--out", run, "--preset", "smoke",
+             "--report-scenes", "4", "--no-ddpm", "--json", "--quiet")
+    s = json.loads(r.stdout)
+    assert s["steps"] == 30 and (run / "model" / "checkpoint.json").exists() and s["cache"]["reused"] is False
+    rep = json.loads((run / "report.json").read_text())
+    assert rep["ratios"]["denoiser_step_flops"] > 1 and rep["fidelity"]["scenes"] == 4
+    again = json.loads(sddt("distill", "--teacher", out_dir / "model", "--data", dataset_dir, "--out", run, "--preset", "smoke",
+                            "--resume", "--json", "--quiet").stdout)
+    assert again["resumed_from"] == 30 and again["cache"]["reused"] is True
+    ev = tmp_path / "eval"
+    r = sddt("evaluate", "--model", out_dir / "model", "--model", run / "model", "--data", dataset_dir, "--planners", "sdd,idm",
+             "--duration", "3", "--steps", "3", "--candidates", "2", "--out", ev, "--record", tmp_path / "rec", "--json", "--quiet")
+    res = json.loads(r.stdout)
+    assert set(res["planners"]) == {"teacher DDIM-3", "student DDIM-3", "idm"}
+    for p in res["planners"].values():
+        assert 0 <= p["overall"]["pdms"] <= 100 and p["overall"]["scenarios"] == res["scenarios"]
+    assert (ev / "evaluation.md").read_text().count("| student DDIM-3 |") == 3     # Table I, Table II, style alignment
+    assert len(list((tmp_path / "rec").glob("student_DDIM-3/*.mcap"))) == res["scenarios"]
+    # the teacher is not a student and a directory is not a checkpoint
+    bad = sddt("distill", "--teacher", run / "model", "--data", dataset_dir, "--out", tmp_path / "x", "--preset", "smoke", check=False)
+    assert bad.returncode == 2 and "is not an SDD teacher" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    bad = sddt("evaluate", "--model", tmp_path, "--data", dataset_dir, check=False)
+    assert bad.returncode == 2 and "not a checkpoint" in bad.stderr
+    bad = sddt("evaluate", "--model", out_dir / "model", "--data", dataset_dir, "--style", "sporty", check=False)
+    assert bad.returncode == 2 and "unknown style" in bad.stderr

@@ -35,7 +35,7 @@ def test_shapes(model, batch):
     cond = model.encode(batch)
     B = batch["style"].shape[0]
     cfg = model.cfg
-    L = cfg.max_agents + 1 + cfg.max_lanes + cfg.max_lights + 2
+    L = cfg.max_agents + 1 + cfg.max_lanes + cfg.max_lights + 2 + int(cfg.route_token)
     assert cond["z"].shape == (B, L, cfg.d_model) and cond["z_valid"].shape == (B, L)
     x = torch.randn(B, cfg.future, 2)
     eps = model.eps(x, torch.full((B,), 500), cond)

@@ -138,6 +138,8 @@ def cmd_train_teacher(args) -> int:
     from teacher.train import effective_config, train
 
     model, tcfg = effective_config(args.preset, args.config, args.steps)
+    if args.attention is not None:
+        model = dict(model, attention=args.attention)
     s = train(args.data, args.out, model, tcfg, resume=args.resume, device=args.device, quiet=args.quiet)
     if s["resumed_from"] >= s["steps"]:
         _emit(args, s, f"already trained: {s['steps']} steps in {args.out} (loss {s['final_loss']}, val loss {s['val_loss']}); model: {s['model']}")
@@ -145,6 +147,46 @@ def cmd_train_teacher(args) -> int:
     _emit(args, s, f"trained {s['steps']} steps ({s['parameters']} parameters) on {s['device']} x{s['processes']} in "
                    f"{s['wall_s']} s ({s['samples_per_s']} samples/s); loss {s['final_loss']}, val loss {s['val_loss']}; "
                    f"model: {s['model']}")
+    return EXIT_OK
+
+
+# ---- distill -----------------------------------------------------------------------------------------
+def cmd_distill(args) -> int:
+    from dataclasses import replace
+
+    from student.config import load_distill_preset
+    from student.distill import distill
+    from student.report import distill_report
+    from teacher.train import load_model
+    from toolchain.atomic import write_json
+    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+
+    sizes, tcfg, dcfg = load_distill_preset(args.preset, args.config)
+    if args.steps is not None:
+        tcfg = replace(tcfg, steps=args.steps)
+    s = distill(args.teacher, args.data, args.out, sizes, tcfg, dcfg, resume=args.resume, device=args.device,
+                quiet=args.quiet, cache_dir=args.cache)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return EXIT_OK
+    report_path = args.out / "report.json"
+    if args.report_scenes >= 0 and not (s["resumed_from"] >= s["steps"] and report_path.exists()):
+        teacher, tmeta = load_model(args.teacher)
+        student, _ = load_model(args.out / "model")
+        rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), args.data,
+                             scenes=args.report_scenes, teacher_ddpm=not args.no_ddpm, quiet=args.quiet)
+        rep["distill"] = {k: v for k, v in s.items() if k != "init_fresh"}
+        write_json(report_path, rep)
+        s["report"] = str(report_path)
+        r = rep["ratios"]
+        fid = rep.get("fidelity", {})
+        key = next((k for k in fid if k.startswith("student_ddim15_vs_teacher_ddpm")), "student_ddim15_vs_teacher_ddim15")
+        extra = (f"; student DDIM-15 vs teacher {key.rsplit('_', 1)[-1].upper()}: ADE {fid[key]['ade']} m, FDE {fid[key]['fde']} m"
+                 if key in fid else "")
+        s["summary"] = (f"{r['parameters']}x fewer parameters, {r['denoiser_step_flops']}x fewer FLOPs per denoising step" + extra)
+    head = "already distilled" if s["resumed_from"] >= s["steps"] else f"distilled {s['steps']} steps in {s['wall_s']} s"
+    _emit(args, s, f"{head} ({s['parameters']} parameters, teacher targets {'reused from' if s['cache']['reused'] else 'cached in'} "
+                   f"{s['cache']['dir']}); loss {s['final_loss']}, val loss {s['val_loss']}; model: {s['model']}"
+                   + (f"; {s['summary']}; report: {s['report']}" if "summary" in s else ""))
     return EXIT_OK
 
 
@@ -177,6 +219,104 @@ def cmd_plan(args) -> int:
     _emit(args, s, f"planned {s['frames']} frames of {s['log']} ({s['style']}, {s['sampler']}) -> {s['out']}; "
                    f"mean planned speed {s['mean_planned_speed']} m/s, {s['fallbacks']} fallback stops")
     return EXIT_OK
+
+
+# ---- evaluate ----------------------------------------------------------------------------------------
+def cmd_evaluate(args) -> int:
+    from toolchain.atomic import write_json
+    from toolchain.evaluation.baselines import ConstantVelocityPlanner, IDMPlanner, LogReplayPlanner, SDDPlannerAdapter
+    from toolchain.evaluation.evaluate import evaluate, markdown
+
+    names = [n.strip() for n in args.planners.split(",") if n.strip()]
+    known = {"sdd", "idm", "cv", "replay"}
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise InputError(None, f"unknown planners {bad} (choose from {', '.join(sorted(known))})")
+    planners = {}
+    note = ""
+    for n in names:
+        if n == "sdd":
+            if not args.model:
+                raise InputError(None, "planner 'sdd' needs --model")
+            from teacher.train import load_model
+
+            notes = []
+            for path in args.model:
+                model, meta = load_model(path, device=args.device or "cpu")
+                if args.kappa is not None or args.gamma is not None:
+                    _override_attention(model, args.kappa, args.gamma)
+                planner = _planner_from_args(args, model, meta)
+                spec = f"{planner.cfg.sampler.kind.upper()}-{len(planner.make_sampler().timesteps)}"
+                who = meta["kind"].replace("sdd-", "")
+                label = f"{who} {spec}"
+                if label in planners:
+                    label = f"{who} {spec} ({Path(path).parent.name or Path(path).name})"
+                notes.append(f"{label}: {Path(path)}")
+                planners[label] = SDDPlannerAdapter(planner)
+            note = (f"SDD planners: K = {args.candidates}, guidance {args.guidance}, selection {args.selection}"
+                    + ("" if args.kappa is None else f", kappa = {args.kappa}") + ("" if args.gamma is None else f", gamma = {args.gamma}")
+                    + "; " + "; ".join(notes))
+        elif n == "idm":
+            planners["idm"] = IDMPlanner()
+        elif n == "cv":
+            planners["constant-velocity"] = ConstantVelocityPlanner()
+        else:
+            planners["log-replay"] = LogReplayPlanner()
+    res = evaluate(planners, args.data, args.split, mode=args.mode, style=args.style, duration=args.duration,
+                   reactive=args.reactive, seed=args.seed, logs_dir=args.logs, quiet=args.quiet,
+                   record_dir=args.record, per_log=args.per_log)
+    res["note"] = note
+    res = _finite(res)
+    md = markdown(res, note)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_json(args.out / "evaluation.json", res)
+        from toolchain.atomic import atomic_file
+
+        with atomic_file(args.out / "evaluation.md", "w") as f:
+            f.write(md + "\n")
+    if args.json:
+        print(json.dumps(res, indent=2, sort_keys=True, default=_json_default))
+    else:
+        print(md)
+    return EXIT_OK
+
+
+def _json_default(o):
+    return None
+
+
+def _finite(o):
+    """NaN / infinity (an undefined metric, e.g. no leader for a headway) -> null, recursively."""
+    import math
+
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
+def _override_attention(model, kappa, gamma) -> None:
+    """Inference-time overrides for the kappa / gamma sweeps (a trained model is not retrained)."""
+    import math
+
+    import torch
+
+    from teacher.encoder import KAPPA_MIN
+
+    for layer in model.encoder.agent_attn:
+        if kappa is not None:
+            if not 0 < kappa <= 1:
+                raise InputError(None, "--kappa must be in (0, 1]")
+            u = (kappa - KAPPA_MIN) / (1 - KAPPA_MIN)
+            with torch.no_grad():
+                layer.rho.fill_(math.log(u / (1 - u)) if u < 1 else 20.0)
+    for blk in model.encoder.st:
+        if gamma is not None:
+            blk.gamma = gamma
 
 
 # ---- parser -----------------------------------------------------------------------------------------
@@ -234,8 +374,44 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print JSON on stdout")
     v.set_defaults(func=cmd_data_validate)
     _add_train_teacher(sub)
+    _add_distill(sub)
     _add_plan(sub)
+    _add_evaluate(sub)
     return p
+
+
+def _add_evaluate(sub) -> None:
+    e = sub.add_parser("evaluate", help="closed- or open-loop planning metrics: the paper's Tables I and II",
+                       description="Score planners on a dataset split's logs: closed loop (re-plan at 10 Hz, a bicycle "
+                                   "model tracks the plan, agents replay the log or react with IDM) or open loop (each "
+                                   "plan scored against the log). Prints Table I (NC, DAC, TTC, Comf., EP, SM-PDMS, "
+                                   "overall and per style) and the Val14 columns of Table II; Markdown, or JSON with --json.")
+    e.add_argument("--model", type=Path, action="append", default=None,
+                   help="a trained model directory, teacher or student (planner 'sdd'); repeat to compare models side by side")
+    e.add_argument("--data", type=Path, required=True, help="the dataset directory (its manifest names the logs)")
+    e.add_argument("--logs", type=Path, default=None, help="the logs directory, if not where the dataset was built from")
+    e.add_argument("--split", default="test", choices=("train", "val", "test"))
+    e.add_argument("--mode", choices=("closed", "open"), default="closed")
+    e.add_argument("--reactive", action="store_true", help="closed loop: agents follow their paths under IDM instead of replaying")
+    e.add_argument("--style", default="all", help="all (each scenario in its log's style) or one style (only its logs)")
+    e.add_argument("--planners", default="sdd,idm,cv,replay", help="comma-separated: sdd, idm, cv, replay")
+    e.add_argument("--duration", type=_positive(float), default=15.0, help="closed-loop scenario length, s (default 15)")
+    e.add_argument("--per-log", type=_positive(int), default=2,
+                   help="scenarios per log: the first and last window that fit, more spaced evenly between (default 2)")
+    e.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddim", help="the SDD planner's sampler (DDPM-1000 is too slow for closed loop on a CPU)")
+    e.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default 15)")
+    e.add_argument("--candidates", type=_positive(int), default=16)
+    e.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default="dynamic", help="ablation: guidance (Table V)")
+    e.add_argument("--selection", choices=("cost", "base"), default="cost", help="ablation: selection (Table IV)")
+    e.add_argument("--kappa", type=float, default=None, help="ablation: set kappa at inference (Table III sweep)")
+    e.add_argument("--gamma", type=float, default=None, help="ablation: set gamma at inference (Table III sweep)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--device", default=None)
+    e.add_argument("--out", type=Path, default=None, help="also write evaluation.json and evaluation.md here")
+    e.add_argument("--record", type=Path, default=None,
+                   help="closed loop: write every rollout (ego, agents, each step's plan, Foxglove views) to RECORD/<planner>/<scenario>.mcap")
+    common(e)
+    e.set_defaults(func=cmd_evaluate)
 
 
 def _add_plan(sub) -> None:
@@ -271,9 +447,35 @@ def _add_train_teacher(sub) -> None:
     t.add_argument("--config", type=Path, default=None, help="a TOML file with [model] and [train] tables instead of a preset")
     t.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
+    t.add_argument("--attention", choices=("uniform", "static", "learnable"), default=None,
+                   help="ablation (Table IV): the distance-aware attention variant (default: the preset's, learnable)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     common(t)
     t.set_defaults(func=cmd_train_teacher)
+
+
+def _add_distill(sub) -> None:
+    d = sub.add_parser("distill", help="distil a compact student from the teacher (aware of DDIM-15)",
+                       description="Train a narrower, shallower SDD Planner from the teacher: epsilon matching to the "
+                                   "teacher, the ground-truth epsilon loss, feature distillation (z_style and denoiser "
+                                   "blocks through learned projections), timesteps weighted toward the 15 DDIM steps, and "
+                                   "trajectory matching of the student's DDIM-15 to the teacher's 1000-step plans. Teacher "
+                                   "targets are cached by content. Same machinery as train-teacher: resume, torchrun, "
+                                   "checkpoints. Writes OUT/model and OUT/report.json (parameters, FLOPs, fidelity).")
+    d.add_argument("--teacher", type=Path, required=True, help="the teacher's model directory (train-teacher's OUT/model)")
+    d.add_argument("--data", type=Path, required=True, help="dataset directory")
+    d.add_argument("--out", type=Path, required=True, help="run directory; the student lands in OUT/model")
+    d.add_argument("--preset", choices=("smoke", "default", "paper"), default="default",
+                   help="smoke: seconds, for tests; default: for the default teacher on 2 CPU cores; paper: for the paper-size teacher")
+    d.add_argument("--config", type=Path, default=None, help="a TOML file with [student], [train] and [distill] tables instead of a preset")
+    d.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
+    d.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
+    d.add_argument("--cache", type=Path, default=None, help="directory of cached teacher targets (default OUT/cache)")
+    d.add_argument("--report-scenes", type=int, default=64, help="val scenes for the fidelity report (-1: no report)")
+    d.add_argument("--no-ddpm", action="store_true", help="fidelity against the teacher's DDIM-15 only (skip DDPM-1000)")
+    d.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    common(d)
+    d.set_defaults(func=cmd_distill)
 
 
 def _internal_error(exc: BaseException) -> int:

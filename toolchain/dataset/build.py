@@ -191,6 +191,7 @@ def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = N
         "toolchain_version": __version__,
         "config": cfg.to_dict(),
         "styles": list(STYLES),
+        "logs_dir": str(logs_dir.resolve()),
         "sources": [{"file": Path(r["path"]).name, "sha256": sha256_file(r["path"]), "split": split_of_group[r["group"]],
                      "group": r["group"], "kind": r["kind"], "samples": r["count"],
                      **({"recovery": r["recovery"]} if r["recovery"] else {})} for r in results],

@@ -22,6 +22,7 @@ N = 32 agents, L = 32 lane pieces of P = 20 points, G = 8 traffic lights):
 | lanes_valid          | (L,)           |                                                           |
 | lights               | (G, 6)         | stop-line x, y, red, yellow, green, unknown               |
 | lights_valid         | (G,)           |                                                           |
+| route_path           | (16, 2)        | route centreline ahead, every 5 m from the ego's projection |
 | speed_limit          | ()             | limit of the lane the ego drives in, m/s                  |
 | style                | ()             | index into STYLES                                         |
 | log_index, frame     | ()             | where the sample came from                                |
@@ -55,6 +56,8 @@ class FeatureConfig:
     lane_piece: float = 40.0   # m, longer lanes are cut into pieces of at most this length
     map_range: float = 80.0    # m, lane pieces farther away are not considered
     max_lights: int = 8
+    route_points: int = 16     # the route centreline ahead of the ego, sampled every route_spacing m
+    route_spacing: float = 5.0
 
     def __post_init__(self):
         if not 1 <= self.max_agents <= MAX_OBJECTS:
@@ -63,6 +66,8 @@ class FeatureConfig:
             raise ValueError("history, future and stride must be positive")
         if self.lane_points < 2 or self.max_lanes < 1 or self.max_lights < 1:
             raise ValueError("lane_points >= 2, max_lanes >= 1 and max_lights >= 1 are required")
+        if self.route_points < 2 or self.route_spacing <= 0:
+            raise ValueError("route_points >= 2 and route_spacing > 0 are required")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -158,6 +163,42 @@ def sample_frames(log: DriveLog, cfg: FeatureConfig) -> list[int]:
     return out
 
 
+def route_centerline(log: DriveLog, ids: tuple[int, ...]) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The route's lane centrelines in order (duplicate joints removed) and their arclength."""
+    pts = [log.map.lanes[i].centerline for i in ids if i in log.map.lanes]
+    if not pts:
+        return None, None
+    poly = np.concatenate(pts).astype(np.float64)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(poly, axis=0), axis=1) > 1e-6])
+    poly = poly[keep]
+    if len(poly) < 2:
+        return None, None
+    return poly, np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+
+
+def _project_arclength(poly: np.ndarray, cum: np.ndarray, p: np.ndarray) -> float:
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
+    d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+    j = int(np.argmin(d))
+    return float(cum[j] + t[j] * (cum[j + 1] - cum[j]))
+
+
+def _along(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points at arclengths s; beyond either end, straight along the end segment."""
+    out = np.column_stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])])
+    end = poly[-1] - poly[-2]
+    end = end / max(np.linalg.norm(end), 1e-9)
+    over = s > cum[-1]
+    out[over] = poly[-1] + (s[over] - cum[-1])[:, None] * end
+    start = poly[1] - poly[0]
+    start = start / max(np.linalg.norm(start), 1e-9)
+    under = s < 0
+    out[under] = poly[0] + s[under][:, None] * start
+    return out
+
+
 def empty_sample(cfg: FeatureConfig) -> dict[str, np.ndarray]:
     H1, F, N, L, P, G = cfg.history + 1, cfg.future, cfg.max_agents, cfg.max_lanes, cfg.lane_points, cfg.max_lights
     f32 = np.float32
@@ -168,6 +209,7 @@ def empty_sample(cfg: FeatureConfig) -> dict[str, np.ndarray]:
         "agents_future": np.zeros((N, F, 2), f32), "agents_future_mask": np.zeros((N, F), bool),
         "lanes": np.zeros((L, P, 8), f32), "lanes_attr": np.zeros((L, 6), f32), "lanes_valid": np.zeros(L, bool),
         "lights": np.zeros((G, 6), f32), "lights_valid": np.zeros(G, bool),
+        "route_path": np.zeros((cfg.route_points, 2), f32),
         "speed_limit": np.zeros((), f32), "style": np.zeros((), np.int64),
         "log_index": np.zeros((), np.int32), "frame": np.zeros((), np.int32), "t_ns": np.zeros((), np.int64),
     }
@@ -185,6 +227,23 @@ class SampleExtractor:
         self.obs_index = np.full((log.num_frames, max(len(tracks), 1)), -1, dtype=np.int64)
         self.obs_index[log.obj_frame, col] = np.arange(len(col))
         self.obs_col = col
+        self._routes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def route_path(self, t_ns: int, x: float, y: float, h: float) -> np.ndarray:
+        """(route_points, 2) the route centreline from the ego's projection onto it, every
+        route_spacing m, in the ego frame (extended straight past the route's end; a straight line
+        along the ego's heading when the log has no route)."""
+        ids = tuple(self.log.route_at(t_ns) or ())
+        if ids not in self._routes:
+            self._routes[ids] = route_centerline(self.log, ids)
+        poly, cum = self._routes[ids]
+        d = np.arange(self.cfg.route_points) * self.cfg.route_spacing
+        if poly is None:
+            pts = np.column_stack([x + d * np.cos(h), y + d * np.sin(h)])
+        else:
+            s0 = _project_arclength(poly, cum, np.array([x, y]))
+            pts = _along(poly, cum, s0 + d)
+        return to_ego(pts, np.array([x, y]), h)
 
     def sample(self, f0: int) -> dict[str, np.ndarray]:
         """The sample at planning instant f0 (needs `history` frames before it; the future part is
@@ -273,6 +332,7 @@ class SampleExtractor:
                 out["lights_valid"][r] = True
         # ---- scalars -----------------------------------------------------------------------
         out["speed_limit"][()] = self._speed_limit(ex, ey, eh)
+        out["route_path"][:] = self.route_path(t0, ex, ey, eh)
         style = log.style_at(t0)
         out["style"][()] = STYLES.index(style) if style is not None else STYLES.index("normal")
         out["log_index"][()] = self.log_index

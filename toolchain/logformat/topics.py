@@ -57,6 +57,18 @@ PLAN_TOPICS: tuple[Topic, ...] = (
     Topic("/viz/plan", "foxglove.SceneUpdate", False, "per planning call"),
 )
 PLAN_METADATA = "sddt.plan"
+
+# Closed-loop recordings written by `sddt evaluate --record` (one MCAP per planner and scenario;
+# the map is in the source log the metadata names: open both in Foxglove).
+ROLLOUT_TOPICS: tuple[Topic, ...] = (
+    Topic("/ego/state", "sddt.EgoState", True, "10Hz"),
+    Topic("/perception/objects", "sddt.TrackedObjects", True, "10Hz"),
+    Topic("/sim/plan", "sddt.SimPlan", True, "per planning call"),
+    Topic("/tf", "foxglove.FrameTransform", False, "10Hz"),
+    Topic("/viz/scene", "foxglove.SceneUpdate", False, "10Hz"),
+    Topic("/viz/plan", "foxglove.SceneUpdate", False, "per planning call"),
+)
+ROLLOUT_METADATA = "sddt.rollout"
 REQUIRED_TOPICS = tuple(t.name for t in TOPICS if t.required)
 
 
@@ -77,4 +89,4 @@ def validator(name: str) -> Validator:
 
 
 def schema_names() -> list[str]:
-    return sorted({t.schema for t in TOPICS + PLAN_TOPICS})
+    return sorted({t.schema for t in TOPICS + PLAN_TOPICS + ROLLOUT_TOPICS})

@@ -1,0 +1,100 @@
+"""Distillation configuration: the loss weights, the timestep sampler, the teacher-target pool and
+the optional trajectory-level matching; and the presets (`[student]` model sizes, `[train]` the
+teacher's TrainConfig fields, `[distill]` this file's DistillConfig)."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from importlib import resources
+from pathlib import Path
+
+from teacher.config import ModelConfig
+from teacher.train import TrainConfig, _from
+from toolchain.errors import InputError
+
+PRESETS = ("smoke", "default", "paper")
+SIZE_KEYS = ("d_model", "heads", "st_layers", "agent_layers", "fusion_layers", "denoiser_layers", "chunk",
+             "attention", "kappa_init", "gamma", "time_stride")
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    # loss weights (each term can be switched off with 0)
+    w_eps_teacher: float = 1.0    # ||eps_s - eps_teacher||^2 at the same (x_t, t, scene, style)
+    w_eps_true: float = 0.5       # ||eps_s - eps||^2, the ground-truth epsilon loss (L_diff)
+    w_feat_encoder: float = 0.1   # z_style through a learned projection, relative squared error
+    w_feat_denoiser: float = 0.1  # denoiser block outputs through learned projections, relative
+    w_traj: float = 0.5           # student DDIM-N plan vs the teacher's 1000-step plan (reference set)
+    # timesteps: a share drawn from the deployable's DDIM timesteps, the rest uniform on [0, T)
+    ddim_share: float = 0.5
+    ddim_steps: int = 15
+    ddim_spacing: str = "trailing"
+    # the cached teacher-target pool: every train sample in `pool_views` perturbed views (the
+    # teacher's recovery augmentation), each with TrainConfig.noise_per_sample (t, eps) draws
+    pool_views: int = 2
+    # trajectory-level matching on a cached reference set of train scenes
+    traj_scenes: int = 128
+    traj_batch: int = 8           # scenes per trajectory-matching step
+    traj_every: int = 4           # a trajectory-matching term every k-th step
+    traj_teacher_steps: int = 1000  # the teacher's deterministic (eta = 0) pass over this many steps
+    init: str = "teacher"         # teacher (weight selection from the teacher) | random
+
+    def __post_init__(self):
+        ws = (self.w_eps_teacher, self.w_eps_true, self.w_feat_encoder, self.w_feat_denoiser, self.w_traj)
+        if min(ws) < 0 or max(ws) == 0:
+            raise ValueError("loss weights must be >= 0 and not all 0")
+        if not 0 <= self.ddim_share <= 1:
+            raise ValueError("ddim_share must be in [0, 1]")
+        if self.ddim_steps < 1 or self.pool_views < 1 or self.traj_every < 1 or self.traj_batch < 1:
+            raise ValueError("ddim_steps, pool_views, traj_every and traj_batch must be positive")
+        if self.traj_scenes < 0 or not 1 <= self.traj_teacher_steps <= 1000:
+            raise ValueError("traj_scenes must be >= 0 and traj_teacher_steps in [1, 1000]")
+        if self.init not in ("teacher", "random"):
+            raise ValueError("init must be 'teacher' or 'random'")
+        if self.ddim_spacing not in ("trailing", "leading", "linspace"):
+            raise ValueError("ddim_spacing must be trailing, leading or linspace")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_distill_preset(name: str | None = None, path: str | Path | None = None) -> tuple[dict, TrainConfig, DistillConfig]:
+    """(student size overrides, TrainConfig, DistillConfig) from a shipped preset or a TOML file."""
+    if path is not None:
+        where = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as e:
+            raise InputError(path, f"cannot read: {e.strerror or e}") from None
+    else:
+        name = name or "default"
+        if name not in PRESETS:
+            raise InputError(None, f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+        where = f"student preset {name}"
+        text = resources.files("student").joinpath(f"presets/{name}.toml").read_text()
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(where, f"is not valid TOML ({e})") from None
+    unknown = set(doc) - {"student", "train", "distill"}
+    if unknown:
+        raise InputError(where, f"unknown sections {sorted(unknown)} (expected [student], [train] and [distill])")
+    sizes = dict(doc.get("student", {}))
+    known = {f.name for f in fields(ModelConfig)}
+    bad = set(sizes) - known
+    if bad:
+        raise InputError(where, f"unknown [student] keys {sorted(bad)}")
+    return sizes, _from(TrainConfig, dict(doc.get("train", {})), where), _from(DistillConfig, dict(doc.get("distill", {})), where)
+
+
+def student_config(teacher_cfg: ModelConfig, sizes: dict) -> ModelConfig:
+    """The student's ModelConfig: the teacher's with the preset's sizes (input shapes and the
+    encoder's inputs stay the teacher's, so it plans through the same samplers and guidance)."""
+    fixed = {k for k in sizes if k not in SIZE_KEYS}
+    if fixed:
+        raise InputError(None, f"[student] may set only sizes {SIZE_KEYS}; {sorted(fixed)} come from the teacher")
+    try:
+        return ModelConfig.from_dict({**teacher_cfg.to_dict(), **sizes})
+    except ValueError as e:
+        raise InputError(None, str(e)) from None

@@ -1,0 +1,103 @@
+"""The distillation report: parameters and FLOPs per planning call for teacher and student, and the
+student's fidelity to the teacher on held-out scenes under the same noise.
+
+FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` on a real call (matrix products:
+linear layers and attention matmuls; elementwise work is not counted): the encoder once per call,
+the denoiser once per step for K candidates, so a call costs encoder + steps x denoiser(K).
+Fidelity: the selected plan (K candidates, dynamic guidance, cost-based selection, the same seed)
+of the student with DDIM-15 against the teacher's with DDPM-1000 and with DDIM-15, ADE / FDE in
+metres over the 5-s horizon.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from toolchain.dataset.loader import DriveDataset
+from toolchain.diffusion.samplers import SamplerSpec
+from toolchain.diffusion.schedule import NoiseSchedule
+from toolchain.planning.planner import Planner, PlannerConfig
+from toolchain.progress import Progress
+
+
+def _count(fn) -> int:
+    with FlopCounterMode(display=False) as fc:
+        fn()
+    return int(fc.get_total_flops())
+
+
+@torch.no_grad()
+def flops_per_call(model, batch: dict, candidates: int = 16, steps: int = 15) -> dict:
+    """FLOPs of one planning call for one scene (batch of 1)."""
+    b = {k: v[:1] for k, v in batch.items()}
+    cond = model.encode(b)
+    enc = _count(lambda: model.encode(b))
+    ck = model.repeat_cond(cond, candidates)
+    x = torch.zeros(candidates, model.cfg.future, 2, device=b["ego_hist"].device)
+    t = torch.full((candidates,), 500, dtype=torch.long, device=x.device)
+    den = _count(lambda: model.eps(x, t, ck))
+    return {"parameters": int(sum(p.numel() for p in model.parameters())),
+            "encoder_parameters": int(sum(p.numel() for p in model.encoder.parameters())),
+            "denoiser_parameters": int(sum(p.numel() for p in model.denoiser.parameters())),
+            "encoder_flops": enc, "denoiser_step_flops": den, "candidates": candidates, "steps": steps,
+            "call_flops": enc + steps * den}
+
+
+def _ade_fde(a: torch.Tensor, b: torch.Tensor) -> tuple[list[float], list[float]]:
+    d = (a[..., :2] - b[..., :2]).norm(dim=-1)
+    return d.mean(-1).tolist(), d[..., -1].tolist()
+
+
+@torch.no_grad()
+def fidelity(teacher, student, schedule: NoiseSchedule, ds: DriveDataset, scenes: int = 64, candidates: int = 16,
+             batch: int = 16, seed: int = 0, teacher_ddpm: bool = True, quiet: bool = False) -> dict:
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(scenes, len(ds))).astype(np.int64))
+    mk = lambda m, spec: Planner(m, schedule, PlannerConfig(num_candidates=candidates, sampler=spec))  # noqa: E731
+    ddim = SamplerSpec("ddim", 15)
+    planners = {"teacher_ddim15": mk(teacher, ddim), "student_ddim15": mk(student, ddim)}
+    if teacher_ddpm:
+        planners["teacher_ddpm1000"] = mk(teacher, SamplerSpec("ddpm", 1000))
+    res = {k: [] for k in planners}
+    gt = []
+    with Progress(len(idx), "fidelity", unit="scene", quiet=quiet) as bar:
+        for s in range(0, len(idx), batch):
+            b = ds.gather(idx[s:s + batch])
+            for k, p in planners.items():
+                res[k].append(p.plan(b, seed=seed + s).plan.cpu())
+            gt.append(b["ego_future"])
+            bar.update(len(b["style"]))
+    plans = {k: torch.cat(v) for k, v in res.items()}
+    expert = torch.cat(gt)
+    out = {"scenes": int(len(idx)), "candidates": candidates, "split": ds.split}
+
+    def pair(a, b):
+        ade, fde = _ade_fde(plans[a], plans[b] if b != "expert" else expert)
+        return {"ade": round(float(np.mean(ade)), 4), "fde": round(float(np.mean(fde)), 4)}
+
+    ref = "teacher_ddpm1000" if teacher_ddpm else "teacher_ddim15"
+    out["student_ddim15_vs_" + ref] = pair("student_ddim15", ref)
+    out["student_ddim15_vs_teacher_ddim15"] = pair("student_ddim15", "teacher_ddim15")
+    if teacher_ddpm:
+        out["teacher_ddim15_vs_teacher_ddpm1000"] = pair("teacher_ddim15", "teacher_ddpm1000")
+    for k in plans:
+        out[f"{k}_vs_expert"] = pair(k, "expert")
+    return out
+
+
+def distill_report(teacher, student, schedule: NoiseSchedule, data_dir, split: str = "val", scenes: int = 64,
+                   teacher_ddpm: bool = True, quiet: bool = False) -> dict:
+    ds = DriveDataset(data_dir, split)
+    b = ds.gather(np.arange(1))
+    ft, fs = flops_per_call(teacher, b), flops_per_call(student, b)
+    rep = {"teacher": ft, "student": fs,
+           "ratios": {"parameters": round(ft["parameters"] / fs["parameters"], 2),
+                      "denoiser_step_flops": round(ft["denoiser_step_flops"] / fs["denoiser_step_flops"], 2),
+                      "encoder_flops": round(ft["encoder_flops"] / fs["encoder_flops"], 2),
+                      "call_flops_ddim15": round(ft["call_flops"] / fs["call_flops"], 2),
+                      "teacher_ddpm1000_call_vs_student_ddim15_call":
+                          round((ft["encoder_flops"] + 1000 * ft["denoiser_step_flops"]) / fs["call_flops"], 1)}}
+    if scenes > 0 and len(ds):
+        rep["fidelity"] = fidelity(teacher, student, schedule, ds, scenes=scenes, teacher_ddpm=teacher_ddpm, quiet=quiet)
+    return rep

@@ -1,0 +1,246 @@
+"""Distillation: the student loads the teacher's compatible weights; each loss term is zero when
+student and teacher agree and positive otherwise; the timestep sampler's weighting is as
+configured; a smoke distillation lowers the student-teacher epsilon error; cached teacher targets
+are reused; the CLI end to end."""
+
+import copy
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from student.config import DistillConfig, load_distill_preset, student_config
+from student.distill import (BlockTap, Projections, TimestepSampler, denoise, distill, distill_losses, trajectory_loss)
+from student.init import init_from_teacher, layer_map
+from teacher.model import SDDPlanner
+from teacher.train import load_model
+from toolchain.dataset.loader import DriveDataset
+from toolchain.diffusion.samplers import DDIMSampler, ddim_timesteps
+from toolchain.diffusion.schedule import NoiseSchedule
+from toolchain.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def teacher(smoke_run):
+    out, _, _ = smoke_run
+    model, meta = load_model(out / "model")
+    return model, meta, out / "model"
+
+
+def test_layer_map():
+    assert layer_map(2, 3) == [1, 2] and layer_map(1, 3) == [2] and layer_map(3, 3) == [0, 1, 2] and layer_map(4, 2) == [0, 0, 1, 1]
+
+
+def test_student_loads_the_teachers_compatible_weights(teacher):
+    t, meta, _ = teacher
+    # same width, fewer blocks: everything is copied, the blocks by depth
+    deep = SDDPlanner(student_config(t.cfg, {"denoiser_layers": 3, "fusion_layers": 2}), meta["normalization"])
+    s = SDDPlanner(student_config(t.cfg, {"denoiser_layers": 1, "fusion_layers": 1}), meta["normalization"])
+    rep = init_from_teacher(s, deep)
+    assert rep["fresh"] == [] and rep["selected"] == 0
+    assert rep["layer_maps"]["denoiser.blocks"] == [2] and rep["layer_maps"]["encoder.fusion"] == [1]
+    assert torch.equal(s.denoiser.blocks[0].ada.weight, deep.denoiser.blocks[2].ada.weight)
+    assert torch.equal(s.encoder.fusion[0].attn.q_proj.weight, deep.encoder.fusion[1].attn.q_proj.weight)
+    # half the width: structured selection, chunk by chunk
+    cfg = student_config(t.cfg, {"d_model": t.cfg.d_model // 2, "heads": max(1, t.cfg.heads // 2)})
+    s = SDDPlanner(cfg, meta["normalization"])
+    rep = init_from_teacher(s, t)
+    assert rep["selected"] > 0 and rep["parameters_from_teacher"] > 0.9 * (rep["parameters_from_teacher"] + rep["parameters_fresh"])
+    ds, dt = s.cfg.d_model, t.cfg.d_model
+    wt, ws = t.denoiser.blocks[0].ada.weight, s.denoiser.blocks[0].ada.weight          # (9 D, D): nine chunks
+    for c in range(9):
+        assert torch.equal(ws[c * ds:(c + 1) * ds], wt[c * dt:c * dt + ds, :ds])
+    pt, ps = t.encoder.pool.weight, s.encoder.pool.weight                              # (D, 2 D): [last, pooled]
+    assert torch.equal(ps[:, ds:], pt[:ds, dt:dt + ds])
+    lt, ls = t.encoder.lane_out[0].weight, s.encoder.lane_out[0].weight                # (D, D + 6)
+    assert torch.equal(ls[:, ds:], lt[:ds, dt:])
+    # an identical configuration reproduces the teacher exactly
+    s = SDDPlanner(t.cfg, meta["normalization"])
+    init_from_teacher(s, t)
+    s.eval()
+    b = DriveDataset(meta["dataset"]["path"], "val").gather(np.arange(3))
+    x, tt = torch.randn(3, t.cfg.future, 2), torch.tensor([10, 500, 990])
+    with torch.no_grad():
+        assert torch.equal(s(x, tt, b), t(x, tt, b))
+
+
+def _batch(meta, n=4):
+    return DriveDataset(meta["dataset"]["path"], "train").gather(np.arange(n))
+
+
+def _targets(t, schedule, b, tt, eps, reps, blocks):
+    tap = BlockTap([t.denoiser.blocks[i] for i in blocks])
+    with torch.no_grad():
+        cond = t.encode(b)
+        x0 = t.normalizer.traj_to_model(b["ego_future"][..., :2]).repeat_interleave(reps, 0)
+        e = t.eps(schedule.q_sample(x0, tt, eps), tt, t.repeat_cond(cond, reps))
+        h = torch.stack(tap.take(), 1)
+    tap.close()
+    return e, cond["z"], cond["z_valid"], h
+
+
+def test_each_loss_is_zero_when_student_and_teacher_agree(teacher):
+    t, meta, _ = teacher
+    schedule = NoiseSchedule()
+    b = _batch(meta)
+    reps, F = 2, t.cfg.future
+    g = torch.Generator().manual_seed(0)
+    tt = torch.randint(0, 1000, (4 * reps,), generator=g)
+    eps = torch.randn(4 * reps, F, 2, generator=g)
+    blocks = list(range(len(t.denoiser.blocks)))
+    e_t, z_t, zv, h_t = _targets(t, schedule, b, tt, eps, reps, blocks)
+    student = copy.deepcopy(t)
+    proj = Projections(t.cfg.d_model, t.cfg.d_model, len(blocks), selection_init=True)
+    tap = BlockTap(list(student.denoiser.blocks))
+    with torch.no_grad():
+        same = distill_losses(student, proj, schedule, b, tt, eps, e_t, z_t, zv, h_t, reps, tap)
+    for k in ("eps_teacher", "feat_encoder", "feat_denoiser"):
+        assert same[k].item() < 1e-6, k
+    assert same["eps_true"].item() > 0      # against the true noise, not the teacher: never exactly zero
+    sampler = DDIMSampler(schedule)
+    sampler.set_timesteps(15)
+    xT = torch.randn(4, F, 2, generator=g)
+    with torch.no_grad():
+        x0_t = denoise(t, sampler, t.encode(b), xT)
+        assert trajectory_loss(student, sampler, b, xT, x0_t).item() < 1e-10
+    # disagreement: every term positive
+    with torch.no_grad():
+        for p in student.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        diff = distill_losses(student, proj, schedule, b, tt, eps, e_t, z_t, zv, h_t, reps, tap)
+        assert trajectory_loss(student, sampler, b, xT, x0_t).item() > 1e-6
+    for k, v in diff.items():
+        assert v.item() > 1e-4, k
+    tap.close()
+
+
+def test_the_ground_truth_term_is_the_diffusion_loss(teacher):
+    from teacher.train import diffusion_loss
+
+    t, meta, _ = teacher
+    schedule = NoiseSchedule()
+    b = _batch(meta, 2)
+    tt = torch.tensor([5, 5, 700, 700])
+    eps = torch.randn(4, t.cfg.future, 2)
+    e_t, z_t, zv, h_t = _targets(t, schedule, b, tt, eps, 2, [0])
+    proj = Projections(t.cfg.d_model, t.cfg.d_model, 1, True)
+    tap = BlockTap([t.denoiser.blocks[0]])
+    with torch.no_grad():
+        out = distill_losses(t, proj, schedule, b, tt, eps, e_t, z_t, zv, h_t, 2, tap)
+        ref = diffusion_loss(t, schedule, b, tt, eps, 2)
+    tap.close()
+    assert out["eps_true"].item() == pytest.approx(ref.item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("share", [0.0, 0.5, 0.9])
+def test_timestep_sampler_weighting(share):
+    ts = ddim_timesteps(1000, 15, "trailing")
+    s = TimestepSampler(1000, ts, share)
+    p = s.probabilities()
+    assert p.sum().item() == pytest.approx(1.0)
+    n = 300_000
+    draws = s.sample(n, torch.Generator().manual_seed(1))
+    counts = torch.bincount(draws, minlength=1000).double() / n
+    on = torch.zeros(1000, dtype=torch.bool)
+    on[ts] = True
+    assert counts[on].sum().item() == pytest.approx(share + (1 - share) * 15 / 1000, abs=0.01)
+    off = counts[~on]
+    assert off.sum().item() == pytest.approx((1 - share) * 985 / 1000, abs=0.01)
+    assert (counts > 0).sum() > 900 if share < 1 else True            # the rest keeps its coverage
+    # each DDIM timestep about equally often
+    if share > 0:
+        per = counts[on]
+        assert per.max() / per.min() < 1.2
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        DistillConfig(ddim_share=1.5)
+    with pytest.raises(ValueError):
+        DistillConfig(w_eps_teacher=0, w_eps_true=0, w_feat_encoder=0, w_feat_denoiser=0, w_traj=0)
+    sizes, tcfg, dcfg = load_distill_preset("smoke")
+    assert sizes["d_model"] == 16 and tcfg.steps == 30 and dcfg.pool_views == 1
+
+
+@pytest.fixture(scope="module")
+def smoke_distill(teacher, tmp_path_factory):
+    _, meta, tdir = teacher
+    sizes, tcfg, dcfg = load_distill_preset("smoke")
+    root = tmp_path_factory.mktemp("distill")
+    s = distill(tdir, meta["dataset"]["path"], root / "a", sizes, tcfg, dcfg, quiet=True, cache_dir=root / "cache")
+    return s, root, (sizes, tcfg, dcfg)
+
+
+def _eps_error(model, t, meta):
+    schedule = NoiseSchedule()
+    ds = DriveDataset(meta["dataset"]["path"], "val")
+    b = ds.gather(np.arange(min(32, len(ds))))
+    g = torch.Generator().manual_seed(5)
+    n = b["style"].shape[0]
+    tt = torch.tensor(ddim_timesteps(1000, 15))[torch.randint(0, 15, (n,), generator=g)]
+    eps = torch.randn(n, t.cfg.future, 2, generator=g)
+    with torch.no_grad():
+        x0 = t.normalizer.traj_to_model(b["ego_future"][..., :2])
+        xt = schedule.q_sample(x0, tt, eps)
+        return (model(xt, tt, b) - t(xt, tt, b)).pow(2).mean().item()
+
+
+def test_smoke_distillation_lowers_the_student_teacher_error(teacher, smoke_distill):
+    from student.distill import build_student
+
+    t, meta, _ = teacher
+    s, root, (sizes, tcfg, dcfg) = smoke_distill
+    assert s["cache"]["reused"] is False and s["steps"] == tcfg.steps
+    init, _ = build_student(t, meta, sizes, dcfg, tcfg.seed)
+    init.eval()
+    student, smeta = load_model(root / "a" / "model")
+    assert smeta["kind"] == "sdd-student" and student.cfg.d_model == 16
+    assert smeta["deploy"]["timesteps"] == ddim_timesteps(1000, 15)
+    before, after = _eps_error(init, t, meta), _eps_error(student, t, meta)
+    assert after < 0.8 * before, (before, after)
+
+
+def test_teacher_targets_are_cached_and_runs_are_deterministic(teacher, smoke_distill):
+    from toolchain.checkpoint import load_tensors, read_meta
+
+    _, meta, tdir = teacher
+    s, root, (sizes, tcfg, dcfg) = smoke_distill
+    s2 = distill(tdir, meta["dataset"]["path"], root / "b", sizes, tcfg, dcfg, quiet=True, cache_dir=root / "cache")
+    assert s2["cache"]["reused"] is True and s2["cache"]["key"] == s["cache"]["key"]
+    wa = load_tensors(root / "a" / "model", "model", read_meta(root / "a" / "model"))
+    wb = load_tensors(root / "b" / "model", "model", read_meta(root / "b" / "model"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # a tampered cache is refused with a clear message
+    pool = next((root / "cache").glob("*/pool.safetensors"))
+    data = bytearray(pool.read_bytes())
+    data[-10] ^= 0xFF
+    pool.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="SHA-256"):
+        distill(tdir, meta["dataset"]["path"], root / "c", sizes, tcfg, dcfg, quiet=True, cache_dir=root / "cache")
+
+
+def test_student_plans_through_the_same_planner(smoke_distill):
+    from toolchain.diffusion.samplers import SamplerSpec
+    from toolchain.planning.planner import Planner, PlannerConfig
+
+    _, root, _ = smoke_distill
+    student, meta = load_model(root / "a" / "model")
+    b = DriveDataset(meta["dataset"]["path"], "val").gather(np.arange(2))
+    out = Planner(student, NoiseSchedule(), PlannerConfig(num_candidates=4, sampler=SamplerSpec("ddim", 15))).plan(b, seed=1)
+    assert out.plan.shape == (2, student.cfg.future, 3) and torch.isfinite(out.plan).all()
+
+
+def test_report_counts_flops(teacher, smoke_distill):
+    from student.report import distill_report
+
+    t, meta, _ = teacher
+    _, root, _ = smoke_distill
+    student, _ = load_model(root / "a" / "model")
+    rep = distill_report(t, student, NoiseSchedule(), meta["dataset"]["path"], scenes=4, teacher_ddpm=False, quiet=True)
+    assert rep["teacher"]["denoiser_step_flops"] > rep["student"]["denoiser_step_flops"] > 0
+    assert rep["teacher"]["call_flops"] == rep["teacher"]["encoder_flops"] + 15 * rep["teacher"]["denoiser_step_flops"]
+    assert rep["ratios"]["denoiser_step_flops"] > 2
+    f = rep["fidelity"]
+    assert f["scenes"] == 4 and f["student_ddim15_vs_teacher_ddim15"]["ade"] >= 0
+    json.dumps(rep, allow_nan=False)

@@ -1,0 +1,291 @@
+"""Metrics of a driven or planned ego trajectory, as the NAVSIM / nuPlan family defines them.
+
+A trajectory is (T, 3) x, y, heading in the log's map frame at 10 Hz (row 0 = the start state);
+the scene gives the other agents' boxes on the same time grid, the drivable area and the route.
+
+- NC (no at-fault collision, nuPlan `no_ego_at_fault_collisions`): oriented-box overlap with an
+  agent; not at fault when the ego is stopped or is hit from behind. 0 for a vehicle, pedestrian
+  or cyclist, 0.5 for a static obstacle, 1 otherwise.
+- DAC (drivable-area compliance): every corner of the ego footprint inside the drivable area (or
+  within nuPlan's 0.3 m violation tolerance of it), at every step -> 1, else 0.
+- TTC (time to collision, NAVSIM): at every step, the ego box is projected at constant speed and
+  heading 0 .. threshold seconds ahead (0.1 s steps; threshold 0.9 s for PDMS); an at-fault overlap
+  with an agent at that future time gives 0.
+- Comfort: the nuPlan bounds (`REFERENCE.md`, nuPlan devkit `ego_is_comfortable`) on
+  Savitzky-Golay derivatives (window 0.9 s, quadratic): |jerk| < 8.37 m/s^3, |lateral acceleration|
+  < 4.89 m/s^2, longitudinal acceleration in (-4.05, 2.40) m/s^2, |yaw acceleration| < 1.93 rad/s^2,
+  |longitudinal jerk| < 4.13 m/s^3, |yaw rate| < 0.95 rad/s; all must hold -> 1.
+- EP (ego progress): progress along the route centreline divided by the larger of the expert's and
+  the rule-based reference's; 1 when that maximum is under 5 m; clipped to [0, 1].
+- PDMS = NC * DAC * (5 TTC + 5 EP + 2 C) / 12.
+- SM-PDMS (StyleDrive, arXiv 2506.23982): the same structure with style-dependent sub-metrics. We
+  follow the public copy with a *binary* TTC whose threshold depends on the style (0.8 / 1.0 /
+  1.2 s for aggressive / normal / conservative) and comfort bounds scaled by 1.2 / 1.0 / 0.8; the
+  progress target is the reference progress scaled by 1.1 / 1.0 / 0.9 (the other copy's scaling,
+  kept in the standard ratio form). All constants live in `StyleMetricConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from toolchain.evaluation.geometry import box_corners, boxes_overlap, points_in_polygons, project_to_polyline
+
+DT = 0.1
+DAC_TOLERANCE = 0.3   # m: nuPlan drivable_area_compliance max_violation_threshold
+STATIC_CLASS = 3  # OBJECT_CLASSES.index("static_obstacle")
+
+
+@dataclass(frozen=True)
+class ComfortBounds:
+    """nuPlan's comfort bounds (REFERENCE.md)."""
+    max_jerk: float = 8.37
+    max_lat_acc: float = 4.89
+    min_lon_acc: float = -4.05
+    max_lon_acc: float = 2.40
+    max_yaw_acc: float = 1.93
+    max_lon_jerk: float = 4.13
+    max_yaw_rate: float = 0.95
+
+    def scaled(self, k: float) -> "ComfortBounds":
+        return ComfortBounds(*(v * k for v in asdict(self).values()))
+
+
+@dataclass(frozen=True)
+class StyleMetricConfig:
+    ttc_threshold: dict = field(default_factory=lambda: {"aggressive": 0.8, "normal": 1.0, "conservative": 1.2})
+    comfort_scale: dict = field(default_factory=lambda: {"aggressive": 1.2, "normal": 1.0, "conservative": 0.8})
+    progress_scale: dict = field(default_factory=lambda: {"aggressive": 1.1, "normal": 1.0, "conservative": 0.9})
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    comfort: ComfortBounds = ComfortBounds()
+    pdms_ttc_horizon: float = 0.9       # s (NAVSIM: 0, 0.3, 0.6, 0.9)
+    min_progress: float = 5.0           # m: below it EP = 1
+    stopped_speed: float = 0.05         # m/s: a stopped ego is never at fault
+    savgol_window: int = 9
+    style: StyleMetricConfig = StyleMetricConfig()
+
+
+@dataclass
+class SceneAgents:
+    """Other agents on the trajectory's time grid (T steps)."""
+    xy: np.ndarray        # (A, T, 2)
+    heading: np.ndarray   # (A, T)
+    length: np.ndarray    # (A,)
+    width: np.ndarray     # (A,)
+    cls: np.ndarray       # (A,) index into OBJECT_CLASSES
+    present: np.ndarray   # (A, T) bool
+
+    def corners(self) -> np.ndarray:
+        return box_corners(self.xy[..., 0], self.xy[..., 1], self.heading, self.length[:, None], self.width[:, None])
+
+
+# ---- kinematics ----------------------------------------------------------------------------------
+def savgol_coeffs(window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    m = window // 2
+    A = np.vander(np.arange(-m, m + 1, dtype=np.float64), order + 1, increasing=True)
+    fact = float(np.prod(np.arange(1, deriv + 1))) if deriv else 1.0
+    return np.linalg.pinv(A)[deriv] * fact / dt**deriv
+
+
+def savgol(x: np.ndarray, deriv: int, window: int = 9, order: int = 2, dt: float = DT) -> np.ndarray:
+    """Savitzky-Golay smoothed derivative of a 1-D signal; the first and last half-windows use the
+    polynomial fitted to the first and last window (scipy's mode='interp')."""
+    x = np.asarray(x, dtype=np.float64)
+    window = min(window, len(x) if len(x) % 2 else len(x) - 1)
+    if window < order + 2:
+        return np.gradient(x, dt) if deriv == 1 else (np.gradient(np.gradient(x, dt), dt) if deriv == 2 else x)
+    m = window // 2
+    c = savgol_coeffs(window, order, deriv, dt)
+    out = np.empty_like(x)
+    out[m:len(x) - m] = np.convolve(x, c[::-1], mode="valid")
+    t = np.arange(window, dtype=np.float64) * dt
+    for sl, seg in ((slice(0, m), x[:window]), (slice(len(x) - m, len(x)), x[-window:])):
+        poly = np.polynomial.polynomial.Polynomial.fit(t, seg, order).deriv(deriv) if deriv else np.polynomial.polynomial.Polynomial.fit(t, seg, order)
+        idx = np.arange(m) if sl.start == 0 else np.arange(window - m, window)
+        out[sl] = poly(t[idx])
+    return out
+
+
+def kinematics(traj: np.ndarray, window: int = 9) -> dict[str, np.ndarray]:
+    heading = np.unwrap(traj[:, 2])
+    vx = savgol(traj[:, 0], 1, window)
+    vy = savgol(traj[:, 1], 1, window)
+    ax = savgol(traj[:, 0], 2, window)
+    ay = savgol(traj[:, 1], 2, window)
+    c, s = np.cos(heading), np.sin(heading)
+    v_lon = vx * c + vy * s
+    a_lon = ax * c + ay * s
+    a_lat = -ax * s + ay * c
+    yaw_rate = savgol(heading, 1, window)
+    yaw_acc = savgol(heading, 2, window)
+    jerk_lon = savgol(a_lon, 1, window)
+    jerk = np.hypot(savgol(ax, 1, window), savgol(ay, 1, window))
+    speed = np.hypot(vx, vy)
+    return {"speed": speed, "v_lon": v_lon, "a_lon": a_lon, "a_lat": a_lat, "yaw_rate": yaw_rate,
+            "yaw_acc": yaw_acc, "jerk": jerk, "jerk_lon": jerk_lon}
+
+
+def raw_speed(traj: np.ndarray) -> np.ndarray:
+    """Finite-difference speed (T,), the first entry repeated."""
+    v = np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=1) / DT
+    return np.concatenate([v[:1], v]) if len(v) else np.zeros(1)
+
+
+# ---- the sub-metrics -------------------------------------------------------------------------------
+def _at_fault(ego: np.ndarray, ego_len: float, speed: np.ndarray, agent_xy: np.ndarray, t_idx: np.ndarray,
+              stopped: float) -> np.ndarray:
+    """Collisions the ego is not responsible for: it is stopped, or the agent is behind it (rear-ended)."""
+    h = ego[t_idx, 2]
+    rel = agent_xy - ego[t_idx, :2]
+    lon = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
+    return (speed[t_idx] > stopped) & (lon > -ego_len / 4)
+
+
+def no_collision(traj: np.ndarray, ego_size, agents: SceneAgents, cfg: MetricConfig = MetricConfig()) -> tuple[float, list[dict]]:
+    T = len(traj)
+    ego_c = box_corners(traj[:, 0], traj[:, 1], traj[:, 2], ego_size[0], ego_size[1])       # (T, 4, 2)
+    if not len(agents.length):
+        return 1.0, []
+    ov = boxes_overlap(ego_c[None], agents.corners()) & agents.present                        # (A, T)
+    speed = raw_speed(traj)
+    events = []
+    score = 1.0
+    for a in np.nonzero(ov.any(1))[0]:
+        t = int(np.argmax(ov[a]))
+        fault = bool(_at_fault(traj, ego_size[0], speed, agents.xy[a, t][None], np.array([t]), cfg.stopped_speed)[0])
+        events.append({"agent": int(a), "t": t, "class": int(agents.cls[a]), "at_fault": fault})
+        if fault:
+            score = min(score, 0.5 if agents.cls[a] == STATIC_CLASS else 0.0)
+    return score, events
+
+
+def drivable_area_compliance(traj: np.ndarray, ego_size, polygons: list[np.ndarray],
+                             tolerance: float = DAC_TOLERANCE) -> tuple[float, float]:
+    """(DAC, share of footprint corners off the drivable area). A corner outside every polygon but
+    within `tolerance` of one (nuPlan's max_violation_threshold, 0.3 m) still counts as inside."""
+    corners = box_corners(traj[:, 0], traj[:, 1], traj[:, 2], ego_size[0], ego_size[1]).reshape(-1, 2)
+    inside = points_in_polygons(corners, polygons)
+    out = np.nonzero(~inside)[0]
+    if len(out) and tolerance > 0:
+        near = np.zeros(len(out), dtype=bool)
+        for poly in polygons:
+            ring = np.vstack([poly, poly[:1]])
+            _, lat = project_to_polyline(corners[out], ring)
+            near |= np.abs(lat) <= tolerance
+        inside[out[near]] = True
+    return float(inside.all()), float(1 - inside.mean())
+
+
+def time_to_collision_ok(traj: np.ndarray, ego_size, agents: SceneAgents, horizon: float,
+                         cfg: MetricConfig = MetricConfig()) -> float:
+    """1 when no at-fault overlap within `horizon` s of constant-speed, constant-heading projection."""
+    if not len(agents.length):
+        return 1.0
+    T = len(traj)
+    speed = raw_speed(traj)
+    steps = np.arange(0, int(round(horizon / DT)) + 1)
+    acorners = agents.corners()
+    for d in steps:
+        t = np.arange(T)
+        tf = np.minimum(t + d, T - 1)
+        px = traj[:, 0] + np.cos(traj[:, 2]) * speed * d * DT
+        py = traj[:, 1] + np.sin(traj[:, 2]) * speed * d * DT
+        ego_c = box_corners(px, py, traj[:, 2], ego_size[0], ego_size[1])                     # (T, 4, 2)
+        ov = boxes_overlap(ego_c[None], acorners[:, tf]) & agents.present[:, tf] & (speed > cfg.stopped_speed)[None]
+        if ov.any():
+            a, tt = np.nonzero(ov)
+            h = traj[tt, 2]
+            rel = agents.xy[a, tf[tt]] - np.stack([px[tt], py[tt]], -1)
+            lon = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
+            if (lon > -ego_size[0] / 4).any():
+                return 0.0
+    return 1.0
+
+
+def comfort_ok(traj: np.ndarray, bounds: ComfortBounds, window: int = 9) -> tuple[float, dict]:
+    k = kinematics(traj, window)
+    checks = {
+        "jerk": float(np.abs(k["jerk"]).max()) < bounds.max_jerk,
+        "lat_acc": float(np.abs(k["a_lat"]).max()) < bounds.max_lat_acc,
+        "lon_acc": bounds.min_lon_acc < float(k["a_lon"].min()) and float(k["a_lon"].max()) < bounds.max_lon_acc,
+        "yaw_acc": float(np.abs(k["yaw_acc"]).max()) < bounds.max_yaw_acc,
+        "lon_jerk": float(np.abs(k["jerk_lon"]).max()) < bounds.max_lon_jerk,
+        "yaw_rate": float(np.abs(k["yaw_rate"]).max()) < bounds.max_yaw_rate,
+    }
+    return float(all(checks.values())), checks
+
+
+def route_progress(traj: np.ndarray, route: np.ndarray) -> float:
+    s, _ = project_to_polyline(traj[[0, -1], :2], route)
+    return float(s[1] - s[0])
+
+
+def ego_progress(progress: float, reference: float, min_progress: float = 5.0, scale: float = 1.0) -> float:
+    ref = max(reference, 0.0) * scale
+    if ref < min_progress:
+        return 1.0
+    return float(np.clip(progress / ref, 0.0, 1.0))
+
+
+def pdms(nc: float, dac: float, ttc: float, ep: float, c: float) -> float:
+    return nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12.0
+
+
+def displacement_errors(traj: np.ndarray, expert: np.ndarray) -> tuple[float, float]:
+    n = min(len(traj), len(expert))
+    d = np.linalg.norm(traj[:n, :2] - expert[:n, :2], axis=1)
+    return float(d.mean()), float(d[-1])
+
+
+def style_statistics(traj: np.ndarray, agents: SceneAgents, ego_size) -> dict:
+    """Mean speed, mean |longitudinal acceleration| and median time headway to the leader."""
+    k = kinematics(traj)
+    heads = []
+    for t in range(len(traj)):
+        v = k["speed"][t]
+        if v < 3.0:
+            continue
+        m = agents.present[:, t]
+        if not m.any():
+            continue
+        rel = agents.xy[m, t] - traj[t, :2]
+        h = traj[t, 2]
+        lon = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
+        lat = -rel[:, 0] * np.sin(h) + rel[:, 1] * np.cos(h)
+        ahead = (lon > 0) & (np.abs(lat) < 1.5)
+        if ahead.any():
+            gap = (lon[ahead] - agents.length[m][ahead] / 2 - ego_size[0] / 2).min()
+            if 0 < gap < 60:
+                heads.append(gap / v)
+    return {"speed": float(k["speed"].mean()), "abs_acc": float(np.abs(k["a_lon"]).mean()),
+            "headway": float(np.median(heads)) if heads else float("nan")}
+
+
+def agents_window(scenario, frames) -> SceneAgents:
+    """The scenario's agents on an arbitrary frame window (open-loop horizons)."""
+    from toolchain.evaluation.scenario import agents_on
+
+    return agents_on(scenario.tracks, frames)
+
+
+def score_trajectory(traj: np.ndarray, ego_size, agents: SceneAgents, drivable: list[np.ndarray], route: np.ndarray,
+                     reference_progress: float, style: str, cfg: MetricConfig = MetricConfig()) -> dict:
+    """Every sub-metric, PDMS and SM-PDMS of one trajectory."""
+    nc, events = no_collision(traj, ego_size, agents, cfg)
+    dac, off = drivable_area_compliance(traj, ego_size, drivable)
+    ttc = time_to_collision_ok(traj, ego_size, agents, cfg.pdms_ttc_horizon, cfg)
+    c, _ = comfort_ok(traj, cfg.comfort, cfg.savgol_window)
+    prog = route_progress(traj, route)
+    ep = ego_progress(prog, reference_progress, cfg.min_progress)
+    sc = cfg.style
+    ttc_s = time_to_collision_ok(traj, ego_size, agents, sc.ttc_threshold[style], cfg)
+    c_s, _ = comfort_ok(traj, cfg.comfort.scaled(sc.comfort_scale[style]), cfg.savgol_window)
+    ep_s = ego_progress(prog, reference_progress, cfg.min_progress, sc.progress_scale[style])
+    return {"nc": nc, "dac": dac, "ttc": ttc, "comfort": c, "ep": ep, "pdms": pdms(nc, dac, ttc, ep, c),
+            "ttc_style": ttc_s, "comfort_style": c_s, "ep_style": ep_s, "sm_pdms": pdms(nc, dac, ttc_s, ep_s, c_s),
+            "progress_m": prog, "offroad_share": off, "collisions": events}
