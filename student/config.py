@@ -4,13 +4,11 @@ teacher's TrainConfig fields, `[distill]` this file's DistillConfig)."""
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import asdict, dataclass, fields
-from importlib import resources
 from pathlib import Path
 
 from teacher.config import ModelConfig
-from teacher.train import TrainConfig, _from
+from teacher.train import TrainConfig, _from, read_preset
 from toolchain.errors import InputError
 
 PRESETS = ("smoke", "default", "paper")
@@ -61,22 +59,7 @@ class DistillConfig:
 
 def load_distill_preset(name: str | None = None, path: str | Path | None = None) -> tuple[dict, TrainConfig, DistillConfig]:
     """(student size overrides, TrainConfig, DistillConfig) from a shipped preset or a TOML file."""
-    if path is not None:
-        where = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as e:
-            raise InputError(path, f"cannot read: {e.strerror or e}") from None
-    else:
-        name = name or "default"
-        if name not in PRESETS:
-            raise InputError(None, f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
-        where = f"student preset {name}"
-        text = resources.files("student").joinpath(f"presets/{name}.toml").read_text()
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(where, f"is not valid TOML ({e})") from None
+    doc, where = read_preset("student", name, path, PRESETS, "student preset")
     unknown = set(doc) - {"student", "train", "distill"}
     if unknown:
         raise InputError(where, f"unknown sections {sorted(unknown)} (expected [student], [train] and [distill])")

@@ -82,8 +82,9 @@ def _from(cls, d: dict, where: str):
         raise InputError(where, str(e)) from None
 
 
-def load_preset(name: str | None = None, path: str | Path | None = None) -> tuple[dict, TrainConfig]:
-    """(model overrides, TrainConfig) from a shipped preset or a TOML file; unknown keys are errors."""
+def read_preset(package: str, name: str | None, path: str | Path | None, presets: tuple[str, ...] = PRESETS,
+                label: str = "preset") -> tuple[dict, str]:
+    """(the parsed TOML, where it came from) of a shipped preset of `package` or of a file."""
     if path is not None:
         where = str(path)
         try:
@@ -92,14 +93,19 @@ def load_preset(name: str | None = None, path: str | Path | None = None) -> tupl
             raise InputError(path, f"cannot read: {e.strerror or e}") from None
     else:
         name = name or "default"
-        if name not in PRESETS:
-            raise InputError(None, f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
-        where = f"preset {name}"
-        text = resources.files("teacher").joinpath(f"presets/{name}.toml").read_text()
+        if name not in presets:
+            raise InputError(None, f"unknown preset {name!r} (choose from {', '.join(presets)})")
+        where = f"{label} {name}"
+        text = resources.files(package).joinpath(f"presets/{name}.toml").read_text()
     try:
-        doc = tomllib.loads(text)
+        return tomllib.loads(text), where
     except tomllib.TOMLDecodeError as e:
         raise InputError(where, f"is not valid TOML ({e})") from None
+
+
+def load_preset(name: str | None = None, path: str | Path | None = None) -> tuple[dict, TrainConfig]:
+    """(model overrides, TrainConfig) from a shipped preset or a TOML file; unknown keys are errors."""
+    doc, where = read_preset("teacher", name, path)
     unknown = set(doc) - {"model", "train"}
     if unknown:
         raise InputError(where, f"unknown sections {sorted(unknown)} (expected [model] and [train])")

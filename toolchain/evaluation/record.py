@@ -6,16 +6,14 @@ log the metadata record names (`sddt.rollout`); open both in Foxglove or a later
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from toolchain import __version__
-from toolchain.atomic import current_umask, sha256_file
+from toolchain.atomic import atomic_file, sha256_file
 from toolchain.logformat import foxglove
 from toolchain.logformat.topics import OBJECT_CLASSES, ROLLOUT_METADATA, ROLLOUT_TOPICS, schema_text
 
@@ -41,70 +39,58 @@ def write_rollout(path: str | Path, rollout, planner: str, metrics: dict | None 
     log = sc.log
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.chmod(tmp, 0o666 & ~current_umask())
     ego_size = (float(log.ego_size[0]), float(log.ego_size[1]))
     ag = rollout.agents
     # agent velocities by central differences on the rollout's grid (the simulation holds positions)
     vel = np.gradient(ag.xy, DT, axis=1) if ag.xy.shape[1] > 1 else np.zeros_like(ag.xy)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            w = Writer(fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
-            w.start(profile="", library="sddt")
-            sids, chans = {}, {}
-            for tp in ROLLOUT_TOPICS:
-                if not tp.required and not foxglove_topics:
-                    continue
-                if tp.schema not in sids:
-                    sids[tp.schema] = w.register_schema(tp.schema, "jsonschema", schema_text(tp.schema))
-                chans[tp.name] = w.register_channel(tp.name, "json", sids[tp.schema])
-            meta = {"source_log": str(log.path), "source_sha256": sha256_file(log.path), "scenario": sc.name,
-                    "start_frame": str(sc.start), "steps": str(sc.steps), "style": sc.style, "planner": planner,
-                    "ego_length": repr(ego_size[0]), "ego_width": repr(ego_size[1]), "toolchain_version": __version__,
-                    "metrics": json.dumps(_clean(metrics or {}), sort_keys=True, allow_nan=False)}
-            meta.update({k: str(v) for k, v in (info or {}).items()})
-            w.add_metadata(ROLLOUT_METADATA, meta)
+    with atomic_file(path, "wb") as fh:
+        w = Writer(fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        w.start(profile="", library="sddt")
+        sids, chans = {}, {}
+        for tp in ROLLOUT_TOPICS:
+            if not tp.required and not foxglove_topics:
+                continue
+            if tp.schema not in sids:
+                sids[tp.schema] = w.register_schema(tp.schema, "jsonschema", schema_text(tp.schema))
+            chans[tp.name] = w.register_channel(tp.name, "json", sids[tp.schema])
+        meta = {"source_log": str(log.path), "source_sha256": sha256_file(log.path), "scenario": sc.name,
+                "start_frame": str(sc.start), "steps": str(sc.steps), "style": sc.style, "planner": planner,
+                "ego_length": repr(ego_size[0]), "ego_width": repr(ego_size[1]), "toolchain_version": __version__,
+                "metrics": json.dumps(_clean(metrics or {}), sort_keys=True, allow_nan=False)}
+        meta.update({k: str(v) for k, v in (info or {}).items()})
+        w.add_metadata(ROLLOUT_METADATA, meta)
 
-            def put(topic, t, msg):
-                if topic in chans:
-                    w.add_message(chans[topic], log_time=t, publish_time=t,
-                                  data=json.dumps(msg, separators=(",", ":"), allow_nan=False).encode())
+        def put(topic, t, msg):
+            if topic in chans:
+                w.add_message(chans[topic], log_time=t, publish_time=t,
+                              data=json.dumps(msg, separators=(",", ":"), allow_nan=False).encode())
 
-            for k in range(sc.steps + 1):
-                t = int(log.t_ns[sc.start + k])
-                e = rollout.ego[k]
-                ego = {"timestamp_ns": t, "frame_id": "map",
-                       "pose": {"x": _f(e[0]), "y": _f(e[1]), "heading": _f(_wrap(e[2]), 5)},
-                       "velocity": {"longitudinal": _f(e[3]), "lateral": _f(e[4])},
-                       "acceleration": {"longitudinal": _f(e[5]), "lateral": _f(e[6])},
-                       "yaw_rate": _f(e[7], 5), "steering_angle": 0.0}
-                objs = []
-                for a in np.nonzero(ag.present[:, k])[0][:100]:
-                    objs.append({"track_id": int(sc.tracks[a].track_id), "class": OBJECT_CLASSES[int(ag.cls[a])],
-                                 "pose": {"x": _f(ag.xy[a, k, 0]), "y": _f(ag.xy[a, k, 1]), "heading": _f(_wrap(ag.heading[a, k]), 5)},
-                                 "velocity": {"x": _f(np.clip(vel[a, k, 0], -80, 80)), "y": _f(np.clip(vel[a, k, 1], -80, 80))},
-                                 "size": {"length": _f(ag.length[a], 3), "width": _f(ag.width[a], 3)}, "confidence": 1.0})
-                put("/ego/state", t, ego)
-                put("/perception/objects", t, {"timestamp_ns": t, "frame_id": "map", "objects": objs})
-                put("/tf", t, foxglove.frame_transform(t, ego["pose"]["x"], ego["pose"]["y"], ego["pose"]["heading"]))
-                put("/viz/scene", t, foxglove.scene_update(t, ego, ego_size, objs))
-                if k < len(rollout.plans):
-                    p = rollout.plans[k]
-                    poses = [[_f(x), _f(y), _f(_wrap(h), 5)] for x, y, h in p]
-                    put("/sim/plan", t, {"timestamp_ns": t, "frame_id": "map", "planner": planner, "dt": DT, "poses": poses})
-                    put("/viz/plan", t, {"deletions": [], "entities": [foxglove._entity(
-                        t, "plan", lines=[foxglove.line_strip(p[:, :2], (1.0, 0.2, 0.6, 1.0), 0.35)], lifetime_ns=200_000_000,
-                        metadata={"planner": planner})]})
-            w.finish()
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+        for k in range(sc.steps + 1):
+            t = int(log.t_ns[sc.start + k])
+            e = rollout.ego[k]
+            ego = {"timestamp_ns": t, "frame_id": "map",
+                   "pose": {"x": _f(e[0]), "y": _f(e[1]), "heading": _f(_wrap(e[2]), 5)},
+                   "velocity": {"longitudinal": _f(e[3]), "lateral": _f(e[4])},
+                   "acceleration": {"longitudinal": _f(e[5]), "lateral": _f(e[6])},
+                   "yaw_rate": _f(e[7], 5), "steering_angle": 0.0}
+            objs = []
+            for a in np.nonzero(ag.present[:, k])[0][:100]:
+                objs.append({"track_id": int(sc.tracks[a].track_id), "class": OBJECT_CLASSES[int(ag.cls[a])],
+                             "pose": {"x": _f(ag.xy[a, k, 0]), "y": _f(ag.xy[a, k, 1]), "heading": _f(_wrap(ag.heading[a, k]), 5)},
+                             "velocity": {"x": _f(np.clip(vel[a, k, 0], -80, 80)), "y": _f(np.clip(vel[a, k, 1], -80, 80))},
+                             "size": {"length": _f(ag.length[a], 3), "width": _f(ag.width[a], 3)}, "confidence": 1.0})
+            put("/ego/state", t, ego)
+            put("/perception/objects", t, {"timestamp_ns": t, "frame_id": "map", "objects": objs})
+            put("/tf", t, foxglove.frame_transform(t, ego["pose"]["x"], ego["pose"]["y"], ego["pose"]["heading"]))
+            put("/viz/scene", t, foxglove.scene_update(t, ego, ego_size, objs))
+            if k < len(rollout.plans):
+                p = rollout.plans[k]
+                poses = [[_f(x), _f(y), _f(_wrap(h), 5)] for x, y, h in p]
+                put("/sim/plan", t, {"timestamp_ns": t, "frame_id": "map", "planner": planner, "dt": DT, "poses": poses})
+                put("/viz/plan", t, {"deletions": [], "entities": [foxglove._entity(
+                    t, "plan", lines=[foxglove.line_strip(p[:, :2], (1.0, 0.2, 0.6, 1.0), 0.35)], lifetime_ns=200_000_000,
+                    metadata={"planner": planner})]})
+        w.finish()
     return path
 
 
