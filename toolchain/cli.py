@@ -398,11 +398,7 @@ def _add_evaluate(sub) -> None:
     e.add_argument("--duration", type=_positive(float), default=15.0, help="closed-loop scenario length, s (default 15)")
     e.add_argument("--per-log", type=_positive(int), default=2,
                    help="scenarios per log: the first and last window that fit, more spaced evenly between (default 2)")
-    e.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddim", help="the SDD planner's sampler (DDPM-1000 is too slow for closed loop on a CPU)")
-    e.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default 15)")
-    e.add_argument("--candidates", type=_positive(int), default=16)
-    e.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default="dynamic", help="ablation: guidance (Table V)")
-    e.add_argument("--selection", choices=("cost", "base"), default="cost", help="ablation: selection (Table IV)")
+    _planner_args(e, "; DDPM-1000 is too slow for closed loop on a CPU", " (ablation, Table V)", " (ablation, Table IV)")
     e.add_argument("--kappa", type=float, default=None, help="ablation: set kappa at inference (Table III sweep)")
     e.add_argument("--gamma", type=float, default=None, help="ablation: set gamma at inference (Table III sweep)")
     e.add_argument("--seed", type=int, default=0)
@@ -414,6 +410,16 @@ def _add_evaluate(sub) -> None:
     e.set_defaults(func=cmd_evaluate)
 
 
+def _planner_args(p, sampler_note: str = "", guidance_note: str = "", selection_note: str = "") -> None:
+    """The planner options `plan` and `evaluate` share (read by _planner_from_args)."""
+    p.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddim", help="ddim (default) or ddpm (all 1000 steps)" + sampler_note)
+    p.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default 15)")
+    p.add_argument("--candidates", type=_positive(int), default=16, help="K candidates per call (default 16)")
+    p.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default="dynamic", help="guidance (default dynamic)" + guidance_note)
+    p.add_argument("--selection", choices=("cost", "base"), default="cost",
+                   help="cost-based selection or the first valid candidate" + selection_note)
+
+
 def _add_plan(sub) -> None:
     pl = sub.add_parser("plan", help="plan frame by frame over a drive log and write the plans to MCAP",
                         description="Run the planner (K candidates, sampler with dynamic guidance, feasibility "
@@ -423,11 +429,7 @@ def _add_plan(sub) -> None:
     pl.add_argument("--log", type=Path, required=True, help="the drive log (.mcap)")
     pl.add_argument("--style", required=True, help="aggressive, normal or conservative")
     pl.add_argument("--out", type=Path, required=True, help="the plan file to write (.mcap)")
-    pl.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddim", help="ddim (default) or ddpm (all 1000 steps)")
-    pl.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default 15)")
-    pl.add_argument("--candidates", type=_positive(int), default=16, help="K candidates per call (default 16)")
-    pl.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default="dynamic", help="guidance (default dynamic)")
-    pl.add_argument("--selection", choices=("cost", "base"), default="cost", help="cost-based selection or the first valid candidate")
+    _planner_args(pl)
     pl.add_argument("--every", type=_positive(int), default=1, help="plan every k-th frame (default 1)")
     pl.add_argument("--seed", type=int, default=0)
     pl.add_argument("--device", default=None, help="cpu or cuda")
@@ -435,18 +437,23 @@ def _add_plan(sub) -> None:
     pl.set_defaults(func=cmd_plan)
 
 
+def _run_args(p, lands: str, presets_help: str, tables: str) -> None:
+    """The options train-teacher and distill share."""
+    p.add_argument("--data", type=Path, required=True, help="dataset directory (sddt data build)")
+    p.add_argument("--out", type=Path, required=True, help=f"run directory; {lands} lands in OUT/model")
+    p.add_argument("--preset", choices=("smoke", "default", "paper"), default="default", help=presets_help)
+    p.add_argument("--config", type=Path, default=None, help=f"a TOML file with {tables} tables instead of a preset")
+    p.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
+
+
 def _add_train_teacher(sub) -> None:
     t = sub.add_parser("train-teacher", help="train the SDD Planner teacher (1000-step DDPM)",
                        description="Train the full-precision teacher with the epsilon-prediction loss: AdamW, EMA, "
                                    "warm-up + cosine LR, gradient clipping, validation loss, atomic checkpoints every "
                                    "ckpt_every steps. Launch with torchrun for several processes (gloo on CPU, NCCL on CUDA).")
-    t.add_argument("--data", type=Path, required=True, help="dataset directory (sddt data build)")
-    t.add_argument("--out", type=Path, required=True, help="run directory; the trained model lands in OUT/model")
-    t.add_argument("--preset", choices=("smoke", "default", "paper"), default="default",
-                   help="smoke: seconds, for tests; default: the embedded default (<= 20 min on 2 CPU cores); paper: D=128, H=8, B=32, for a GPU")
-    t.add_argument("--config", type=Path, default=None, help="a TOML file with [model] and [train] tables instead of a preset")
-    t.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
-    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
+    _run_args(t, "the trained model", "smoke: seconds, for tests; default: the embedded default (<= 20 min on 2 CPU cores); "
+                                      "paper: D=128, H=8, B=32, for a GPU", "[model] and [train]")
     t.add_argument("--attention", choices=("uniform", "static", "learnable"), default=None,
                    help="ablation (Table IV): the distance-aware attention variant (default: the preset's, learnable)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
@@ -463,13 +470,8 @@ def _add_distill(sub) -> None:
                                    "targets are cached by content. Same machinery as train-teacher: resume, torchrun, "
                                    "checkpoints. Writes OUT/model and OUT/report.json (parameters, FLOPs, fidelity).")
     d.add_argument("--teacher", type=Path, required=True, help="the teacher's model directory (train-teacher's OUT/model)")
-    d.add_argument("--data", type=Path, required=True, help="dataset directory")
-    d.add_argument("--out", type=Path, required=True, help="run directory; the student lands in OUT/model")
-    d.add_argument("--preset", choices=("smoke", "default", "paper"), default="default",
-                   help="smoke: seconds, for tests; default: for the default teacher on 2 CPU cores; paper: for the paper-size teacher")
-    d.add_argument("--config", type=Path, default=None, help="a TOML file with [student], [train] and [distill] tables instead of a preset")
-    d.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
-    d.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
+    _run_args(d, "the student", "smoke: seconds, for tests; default: for the default teacher on 2 CPU cores; "
+                                "paper: for the paper-size teacher", "[student], [train] and [distill]")
     d.add_argument("--cache", type=Path, default=None, help="directory of cached teacher targets (default OUT/cache)")
     d.add_argument("--report-scenes", type=int, default=64, help="val scenes for the fidelity report (-1: no report)")
     d.add_argument("--no-ddpm", action="store_true", help="fidelity against the teacher's DDIM-15 only (skip DDPM-1000)")
