@@ -4,7 +4,6 @@ Table II (Score, Collisions, TTC, Drivable, Comfort, Progress)."""
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -14,7 +13,7 @@ from toolchain.atomic import sha256_file
 from toolchain.dataset.features import FeatureConfig
 from toolchain.dataset.loader import read_manifest
 from toolchain.errors import InputError
-from toolchain.evaluation.baselines import ConstantVelocityPlanner, IDMPlanner, LogReplayPlanner
+from toolchain.evaluation.baselines import IDMPlanner
 from toolchain.evaluation.closed_loop import open_loop_plans, run_closed_loop
 from toolchain.evaluation.metrics import MetricConfig, agents_window, displacement_errors, route_progress, score_trajectory, style_statistics
 from toolchain.evaluation.record import safe_name, write_rollout

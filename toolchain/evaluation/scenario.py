@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from toolchain.dataset.features import route_centerline
 from toolchain.evaluation.metrics import SceneAgents
 from toolchain.logformat.reader import DriveLog
 
@@ -72,14 +73,10 @@ def agents_on(tracks_: list[Track], frames: np.ndarray) -> SceneAgents:
 
 def route_polyline(log: DriveLog, t_ns: int, extend: float = 150.0) -> np.ndarray:
     """The route's lane centrelines in order, extended straight beyond the last lane."""
-    ids = log.route_at(t_ns) or ()
-    pts = [log.map.lanes[i].centerline for i in ids if i in log.map.lanes]
-    if not pts:
+    poly, _ = route_centerline(log, tuple(log.route_at(t_ns) or ()))
+    if poly is None:
         x, y, h = log.ego[0, :3]
         return np.array([[x, y], [x + extend * np.cos(h), y + extend * np.sin(h)]])
-    poly = np.concatenate(pts)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(poly, axis=0), axis=1) > 1e-6])
-    poly = poly[keep]
     d = poly[-1] - poly[-2]
     d = d / max(np.linalg.norm(d), 1e-9)
     return np.vstack([poly, poly[-1] + extend * d])
