@@ -6,7 +6,6 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.sddt-installed
 TORCH  ?= torch==2.13.0
-DATA   ?= data/default
 
 .PHONY: setup run test bench clean
 
@@ -20,35 +19,30 @@ $(STAMP): pyproject.toml Makefile
 	touch $(STAMP)
 
 RUN    ?= runs/default
+DATASET = $(RUN)/stages/data/out/dataset
 
-# The main job on the built-in default data: regenerate the embedded default drive logs from their
-# seed, build the training dataset, train the default teacher (continuing an interrupted run), report
-# what it does on the validation scenes, distil the student (its report lands in student/report.json),
-# quantize it (INT8 / FP16, calibrated on the DDIM-15 loop) and export the deployable artifact,
-# evaluate teacher, student, deployable and the baselines in closed loop on the held-out test logs,
-# and plan over one held-out log with the deployable.
+# The main job on the built-in default data: `sddt pipeline` regenerates the embedded default drive
+# logs from their seed and builds the dataset, trains the teacher, distils the student, quantizes it
+# (INT8 / FP16, calibrated on the DDIM-15 loop), exports the deployable, validates it against the
+# teacher (fidelity, per-stage latency on this host and predicted on Jetson Orin) and runs the release
+# gates; every stage is cached in $(RUN) and a killed run resumes. Then the deployable plans over
+# one held-out log.
 run: $(STAMP)
-	$(BIN)/sddt data synth --out $(DATA)/logs
-	$(BIN)/sddt data build $(DATA)/logs --out $(DATA)/dataset
-	$(BIN)/sddt train-teacher --data $(DATA)/dataset --out $(RUN)/teacher --preset default --resume
-	$(BIN)/python bench/teacher_report.py --model $(RUN)/teacher/model --data $(DATA)/dataset --out $(RUN)/teacher_report.json
-	$(BIN)/sddt distill --teacher $(RUN)/teacher/model --data $(DATA)/dataset --out $(RUN)/student --preset default --resume
-	$(BIN)/sddt quantize --student $(RUN)/student/model --data $(DATA)/dataset --out $(RUN)/quantized
-	$(BIN)/sddt export --quantized $(RUN)/quantized --out $(RUN)/deployable
-	$(BIN)/sddt evaluate --model $(RUN)/teacher/model --model $(RUN)/student/model --artifact $(RUN)/deployable --data $(DATA)/dataset --split test --mode closed --out $(RUN)/evaluation
-	$(BIN)/sddt plan --artifact $(RUN)/deployable --log $$($(BIN)/python -c "import json; m = json.load(open('$(DATA)/dataset/manifest.json')); print('$(DATA)/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap
+	$(BIN)/sddt pipeline --out $(RUN)
+	$(BIN)/sddt plan --artifact $(RUN)/deployable --log $$($(BIN)/python -c "import json; d = '$(RUN)/stages/data/out'; m = json.load(open(d + '/dataset/manifest.json')); print(d + '/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap --quiet
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
+	$(BIN)/python bench/bench_pipeline.py --preset smoke
 	$(BIN)/python bench/bench_synth.py
 	$(BIN)/python bench/bench_loader.py
-	$(BIN)/python bench/bench_teacher.py train
-	$(BIN)/python bench/bench_teacher.py plan --model $(RUN)/teacher/model
+	$(BIN)/python bench/bench_teacher.py train --data $(DATASET)
+	$(BIN)/python bench/bench_teacher.py plan --model $(RUN)/stages/teacher/out/model --data $(DATASET)
 	$(BIN)/python bench/bench_teacher.py memory
-	$(BIN)/python bench/bench_student.py --teacher $(RUN)/teacher/model --student $(RUN)/student/model
-	$(BIN)/python bench/bench_quant.py --artifact $(RUN)/deployable --student $(RUN)/student/model --teacher $(RUN)/teacher/model
+	$(BIN)/python bench/bench_student.py --teacher $(RUN)/stages/teacher/out/model --student $(RUN)/stages/distill/out/model --data $(DATASET)
+	$(BIN)/python bench/bench_quant.py --artifact $(RUN)/deployable --student $(RUN)/stages/distill/out/model --teacher $(RUN)/stages/teacher/out/model --data $(DATASET)
 
 clean:
 	rm -rf $(VENV) data runs .pytest_cache .hypothesis

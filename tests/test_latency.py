@@ -208,3 +208,57 @@ def test_the_default_gates_file_parses():
     names = {x["name"] for x in g["gate"]}
     assert {"latency.total", "latency.denoise", "fidelity.ade_to_teacher", "fidelity.style_ordering", "artifact.weights_bytes"} <= names
     assert any(x["metric"] == "latency.target.total_ms" and x["max"] == 93.0 for x in g["gate"])
+
+
+HOST_TOML = GPU_TOML.replace('device = "gpu"', 'device = "cpu"').replace(
+    'op_dispatch_us = { value = 2.0, source = "hand" }',
+    'op_dispatch_us = { value = 2.0, source = "hand" }\nview_us = { value = 1.0, source = "hand" }\n'
+    'glue_us = { value = GLUE, source = "hand" }\nglue_autograd_us = { value = 3.0, source = "hand" }')
+
+
+def _host(tmp_path, glue):
+    p = tmp_path / f"host{glue}.toml"
+    p.write_text(HOST_TOML.replace("GLUE", str(glue)))
+    return load_profile(p)
+
+
+def test_kept_inputs_keep_their_layout():
+    from toolchain.latency.model import _copy
+
+    base = torch.arange(6.0).view(2, 3)
+    for x in (base.t(), base[:, 1:], base[:1].expand(4, 3)):
+        y = _copy(x)
+        assert y.stride() == x.stride() and y.storage_offset() == x.storage_offset() and torch.equal(y, x)
+        assert y.untyped_storage().data_ptr() != x.untyped_storage().data_ptr()
+
+
+def test_replay_prices_every_op_and_applies_the_glue_per_op(tiny, tmp_path):
+    from toolchain.latency.model import tracing
+    from toolchain.latency.replay import measure_ops, price_replay
+
+    model, batch = tiny
+    planner = Planner(model, NoiseSchedule(), PlannerConfig(num_candidates=4, sampler=SamplerSpec("ddim", 3)))
+    with torch.no_grad(), tracing([model], keep_inputs=True) as (trace, stage):
+        planner.plan(batch, seed=0, stage=stage)
+    table = measure_ops(trace, budget_s=0.0, max_reps=5)
+    assert len(table) == len(trace.samples) and all(0 <= o.sig < len(table) for o in trace.ops)
+    assert all(t is not None and t > 0 for t in table)           # every signature replays on its kept inputs
+    a, b = price_replay(trace, _host(tmp_path, 0.0), table), price_replay(trace, _host(tmp_path, 2.0), table)
+    assert set(a["stages"]) == {"input", "encoder", "denoise", "selection"}
+    assert a["total_ms"] == pytest.approx(sum(s["ms"] for s in a["stages"].values()), abs=1e-3)
+    plain = sum(1 for o in trace.ops if o.kind != "view" and not o.autograd)
+    assert b["total_ms"] - a["total_ms"] == pytest.approx(plain * 2.0e-3, rel=1e-3)
+    views = sum(1 for o in trace.ops if o.kind == "view")
+    assert views > 0 and a["stages"]["denoise"]["replayed"] == a["stages"]["denoise"]["ops"]
+    # the guidance's gradient runs under autograd: its ops carry the flag and the autograd glue
+    assert any(o.autograd for o in trace.ops if o.stage == "denoise")
+    with pytest.raises(ValueError):
+        price_replay(trace, load_profile("orin-agx-64gb-maxn"), table)
+
+
+def test_only_the_glue_may_be_negative(tmp_path):
+    assert _host(tmp_path, -1.5).values["cpu"]["glue_us"] == -1.5
+    p = tmp_path / "neg.toml"
+    p.write_text(HOST_TOML.replace("GLUE", "0.0").replace("view_us = { value = 1.0", "view_us = { value = -1.0"))
+    with pytest.raises(InputError, match="non-negative"):
+        load_profile(p)

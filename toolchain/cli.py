@@ -297,6 +297,36 @@ def cmd_gate(args) -> int:
     return EXIT_OK if not failed else EXIT_GATE_FAILED
 
 
+# ---- pipeline ----------------------------------------------------------------------------------------
+def cmd_pipeline(args) -> int:
+    from toolchain.errors import EXIT_GATE_FAILED
+    from toolchain.pipeline.config import load_pipeline_config
+    from toolchain.pipeline.run import InternalStageError, Pipeline, summary_table
+
+    cfg = load_pipeline_config(args.preset, args.config)
+    if args.profile is not None:
+        from toolchain.latency.profiles import load_profile
+
+        load_profile(args.profile)
+        cfg = replace(cfg, validate=replace(cfg.validate, profile=args.profile))
+    out = args.out or Path("runs") / cfg.preset
+    quiet = args.quiet or args.json
+    pipe = Pipeline(cfg, out, where=str(args.config) if args.config else f"pipeline preset {cfg.preset}",
+                    baseline=str(args.baseline) if args.baseline else None)
+    try:
+        s = pipe.run(only=args.only, start=getattr(args, "from"), force=args.force, quiet=quiet,
+                     progress=lambda line: print(line, file=sys.stderr, flush=True))
+    except InternalStageError as e:
+        print(f"sddt: internal error: {e}", file=sys.stderr)
+        return EXIT_INTERNAL
+    _emit(args, s, "" if args.quiet else summary_table(s))
+    if args.quiet and not args.json:
+        g = s.get("gate")
+        if g and not g["passed"]:
+            print(f"gates: FAIL: {', '.join(g['failed'])}; {out / 'reports' / 'junit.xml'}")
+    return EXIT_GATE_FAILED if s["exit_code"] == 1 else EXIT_OK
+
+
 # ---- plan --------------------------------------------------------------------------------------------
 def _planner_from_args(args, model, meta):
     from toolchain.diffusion.samplers import SamplerSpec
@@ -611,6 +641,23 @@ def _add_validate(sub) -> None:
     v.add_argument("--seed", type=int, default=0)
     common(v)
     v.set_defaults(func=cmd_validate)
+
+    pp = sub.add_parser("pipeline", help="the whole chain: data, teacher, distil, quantize, export, validate, gate (cached)",
+                        description="Run data -> teacher -> distil -> quantize -> DDIM-15 export -> validate -> gate into one "
+                                    "run directory. Each stage reruns only when its config or an upstream artifact changed; a "
+                                    "killed run resumes from the last checkpoint. Exit 0 all gates pass, 1 a gate failed, 2 bad "
+                                    "input or usage, 3 an internal error (with the log's path).")
+    pp.add_argument("--config", type=Path, default=None, help="a pipeline TOML merged over the preset (unknown keys are errors)")
+    pp.add_argument("--preset", choices=("smoke", "default", "paper"), default=None,
+                    help="the shipped preset (default: the config's `preset`, else default)")
+    pp.add_argument("--profile", default=None, help="the target profile of the latency gates (default orin-agx-64gb-maxn)")
+    pp.add_argument("--baseline", type=Path, default=None, help="a stored baseline report for the regression gates")
+    pp.add_argument("--out", type=Path, default=None, help="the run directory (default runs/PRESET)")
+    pp.add_argument("--from", dest="from", default=None, metavar="STAGE", help="rerun STAGE and every stage after it")
+    pp.add_argument("--only", default=None, metavar="STAGE", help="run only STAGE (its inputs must be complete)")
+    pp.add_argument("--force", action="store_true", help="rerun every stage, cached or not")
+    common(pp)
+    pp.set_defaults(func=cmd_pipeline)
 
     g = sub.add_parser("gate", help="release gates over a validate report: exit 0 pass, 1 a gate failed, 2 bad input",
                        description="Check a `sddt validate` report against the gates data file (default: the paper's Table VI "

@@ -15,6 +15,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,7 +157,7 @@ def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable
         load_optim_state(opt, {k[len("opt."):]: v.to(dev) for k, v in st.items() if k.startswith("opt.")})
         start, history = int(old["step"]), list(old.get("history", []))
     elif resume and not quiet and dist_info.main:
-        print(f"sddt: no checkpoint in {ckpt_root}; starting from scratch")
+        print(f"sddt: no checkpoint in {ckpt_root}; starting from scratch", file=sys.stderr)
 
     def checkpoint(step: int, final: bool = False) -> None:
         if not dist_info.main:

@@ -23,8 +23,11 @@ import numpy as np
 
 from toolchain.atomic import atomic_file, finite, write_json
 from toolchain.errors import InputError
-from toolchain.latency.host import calibrate_host, measure_stages, write_host_profile
-from toolchain.latency.model import predict
+import torch
+
+from toolchain.latency.host import calibrate_host, host_threads, measure_stages, write_host_profile
+from toolchain.latency.model import price, tracing
+from toolchain.latency.replay import price_replay
 from toolchain.latency.profiles import PROFILE_DIR, list_profiles, load_profile
 
 TABLE_VI = {"input": 4.5, "encoder": 14.0, "denoise": 66.5, "selection": 8.0, "total": 93.0}
@@ -35,15 +38,30 @@ def _summ(a) -> dict:
     return {"median": round(float(np.median(a)), 4), "mean": round(float(np.mean(a)), 4), "p90": round(float(np.percentile(a, 90)), 4)}
 
 
-def host_check(planner, model, batch, host, runs: int, default_precision: str) -> dict:
-    meas = measure_stages(planner, batch, runs=runs)
-    pred = predict(lambda stage: planner.plan(batch, seed=0, stage=stage), [model], host, default_precision=default_precision)
+def _errors(pred: dict, stages: dict, total: dict) -> dict:
     err = {}
-    for s, m in meas["stages"].items():
+    for s, m in stages.items():
         p = pred["stages"].get(s, {}).get("ms")
         err[s] = None if p is None or m["p50"] <= 0 else round((p - m["p50"]) / m["p50"], 4)
-    err["total"] = round((pred["total_ms"] - meas["total"]["p50"]) / meas["total"]["p50"], 4)
-    return {"measured": meas, "predicted": pred, "relative_error": err}
+    err["total"] = round((pred["total_ms"] - total["p50"]) / total["p50"], 4) if total["p50"] > 0 else None
+    return err
+
+
+def host_check(planner, model, batch, host, runs: int, default_precision: str) -> dict:
+    """Measured stages (wall and thread CPU time, one thread) against the two host models: op replay
+    (`predicted`, the host model) and the roofline on the host profile (`predicted_roofline`, the
+    model the targets are priced with). Errors are against the CPU-time p50 (what the hypervisor's
+    steal does not inflate) and, alongside, the wall-clock p50."""
+    meas = measure_stages(planner, batch, runs=runs)
+    with host_threads(), torch.no_grad(), tracing([model], default_precision, keep_inputs=True) as (trace, stage):
+        planner.plan(batch, seed=0, stage=stage)
+    with host_threads():
+        replay = price_replay(trace, host)
+    roof = price(trace, host)
+    return {"measured": meas, "predicted": replay, "predicted_roofline": roof,
+            "relative_error": _errors(replay, meas["cpu_stages"], meas["cpu_total"]),
+            "relative_error_wall": _errors(replay, meas["stages"], meas["total"]),
+            "relative_error_roofline": _errors(roof, meas["cpu_stages"], meas["cpu_total"])}
 
 
 def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
@@ -51,19 +69,19 @@ def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
     modes = (model.state.int8_kernel, model.state.fp16)
     model.set_modes("emulate", "fp32")        # the trace must not contain emulation-only casts
     try:
-        out = {}
-        for name in profiles:
-            prof = load_profile(name)
-            if prof.device != "gpu":
-                continue
-            eager = predict(lambda stage: planner.plan(batch, seed=0, stage=stage), [model], prof, default_precision="fp16")
-            graphs = predict(lambda stage: planner.plan(batch, seed=0, stage=stage), [model], prof, default_precision="fp16",
-                             cuda_graphs=True)
-            out[name] = dict(eager, cuda_graphs_total_ms=graphs["total_ms"],
-                             cuda_graphs_stages={k: v["ms"] for k, v in graphs["stages"].items()})
-        return out
+        with torch.no_grad(), tracing([model], "fp16") as (trace, stage):   # one trace, priced on every profile
+            planner.plan(batch, seed=0, stage=stage)
     finally:
         model.set_modes(*modes)
+    out = {}
+    for name in profiles:
+        prof = load_profile(name)
+        if prof.device != "gpu":
+            continue
+        eager, graphs = price(trace, prof), price(trace, prof, cuda_graphs=True)
+        out[name] = dict(eager, cuda_graphs_total_ms=graphs["total_ms"],
+                         cuda_graphs_stages={k: v["ms"] for k, v in graphs["stages"].items()})
+    return out
 
 
 def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, out: Path, student_path: Path | None = None,
@@ -164,10 +182,19 @@ def report_markdown(r: dict) -> str:
         lines.append(f"| {s} | {TABLE_VI[s]} | " + " | ".join(f"{t['stages'].get(s, {}).get('ms', 0):.2f} / {t['cuda_graphs_stages'].get(s, 0):.2f}"
                                                            for t in lat["targets"].values()) + " |")
     lines.append(f"| total | {TABLE_VI['total']} | " + " | ".join(f"{t['total_ms']:.2f} / {t['cuda_graphs_total_ms']:.2f}" for t in lat["targets"].values()) + " |")
-    lines += ["", "Host: measured p50 vs predicted (host profile), relative error:", "", "| model | stage | measured p50 | p90 | p99 | predicted | error |", "|---|---|---:|---:|---:|---:|---:|"]
+    pc = lambda e: "" if e is None else f"{100 * e:+.1f} %"  # noqa: E731
+    lines += ["", "Host (one thread): measured CPU time p50 / p90 / p99 and wall p50, against the op-replay host model and the "
+              "roofline on the host profile; errors against the CPU-time p50:", "",
+              "| model | stage | CPU p50 | p90 | p99 | wall p50 | replay | error | roofline | error |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, h in lat["host"].items():
-        for s, m in list(h["measured"]["stages"].items()) + [("total", h["measured"]["total"])]:
+        meas = h["measured"]
+        for s in list(meas["cpu_stages"]) + ["total"]:
+            c = meas["cpu_total"] if s == "total" else meas["cpu_stages"][s]
+            w = meas["total"] if s == "total" else meas["stages"][s]
             p = h["predicted"]["total_ms"] if s == "total" else h["predicted"]["stages"].get(s, {}).get("ms")
-            e = h["relative_error"].get(s)
-            lines.append(f"| {name} | {s} | {m['p50']} | {m['p90']} | {m['p99']} | {p} | {'' if e is None else f'{100 * e:+.1f} %'} |")
+            r = h["predicted_roofline"]["total_ms"] if s == "total" else h["predicted_roofline"]["stages"].get(s, {}).get("ms")
+            lines.append(f"| {name} | {s} | {c['p50']} | {c['p90']} | {c['p99']} | {w['p50']} | {p} | {pc(h['relative_error'].get(s))} "
+                         f"| {r} | {pc(h['relative_error_roofline'].get(s))} |")
+        lines.append(f"| {name} | steal share during the runs | {meas.get('steal_share')} | | | | | | | |")
     return "\n".join(lines)

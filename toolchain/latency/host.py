@@ -10,10 +10,18 @@ Calibration (each a median of repeated timings):
         arithmetic is negligible), forward without gradients and forward + backward (as the
         guidance runs), timed and divided by the number of aten ops it dispatches: the framework's
         cost per op as the planner's code pays it (Python, module calls, autograd recording)
+    replay glue (for `toolchain.latency.replay`): a held-out eager workload (`glue_workload`: a small
+        transformer with explicit attention projections run over a few steps, and a guidance-like
+        gradient; not the planner) traced, its ops replayed in isolation, and the per-op residual
+        (measured - replay sum) / ops kept, without and with autograd
+Everything on the host is measured on one thread (`host_threads`): the targets' CPU-side stages are
+modelled on one core, and on a 2-vCPU VM a second intra-op thread mostly adds wake-up cost and
+noise (measured here: one planning call p50 286 ms on 1 thread, 423-642 ms on 2).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import time
@@ -89,7 +97,125 @@ def _elementwise_cost(dispatch_us: float) -> float:
     return x.numel() / per_op / 1e9
 
 
+HOST_THREADS = 1
+
+
+@contextlib.contextmanager
+def host_threads(n: int = HOST_THREADS):
+    prev = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
+
+
+def steal_ticks() -> tuple[int, int] | None:
+    """(steal, total) CPU ticks from /proc/stat (Linux), to report the hypervisor's share of a run."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        return v[7], sum(v[:8])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def steal_share(before, after) -> float | None:
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return round((after[0] - before[0]) / (after[1] - before[1]), 4)
+
+
+def glue_workload(seed: int = 0):
+    """A held-out eager workload for the replay glue: (forward without gradients, forward +
+    backward). A 2-layer transformer (explicit q/k/v projections, LayerNorm, GELU MLP) over 12
+    tokens for 8 candidates, run 4 steps with a cost on its output and the cost's gradient."""
+    g = torch.Generator().manual_seed(seed)
+    D, T, B = 32, 12, 8
+
+    class Block(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.q, self.k, self.v, self.o = (torch.nn.Linear(D, D) for _ in range(4))
+            self.n1, self.n2 = torch.nn.LayerNorm(D), torch.nn.LayerNorm(D)
+            self.f1, self.f2 = torch.nn.Linear(D, 2 * D), torch.nn.Linear(2 * D, D)
+
+        def forward(self, x):
+            h = self.n1(x)
+            q, k, v = (m(h).view(B, T, 2, D // 2).transpose(1, 2) for m in (self.q, self.k, self.v))
+            a = torch.softmax(q @ k.transpose(-1, -2) / (D // 2) ** 0.5, -1) @ v
+            x = x + self.o(a.transpose(1, 2).reshape(B, T, D))
+            return x + self.f2(torch.nn.functional.gelu(self.f1(self.n2(x))))
+
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(2, D), Block(), Block(), torch.nn.Linear(D, 2))
+    x0 = torch.randn(B, T, 2, generator=g)
+    obst = torch.randn(5, 1, 2, generator=g)
+
+    def run(x):
+        for _ in range(4):
+            x = x - 0.1 * net(x).clamp(-3, 3)
+        return x
+
+    def cost(x):
+        d = torch.linalg.vector_norm(x[:, None] - obst[None], dim=-1)
+        return torch.exp(-d).sum() + x.diff(dim=1).pow(2).mean()
+
+    def forward():
+        with torch.no_grad():
+            return cost(run(x0))
+
+    def backward():
+        z = x0.clone().requires_grad_(True)
+        (gz,) = torch.autograd.grad(cost(run(z)), z)
+        return gz
+
+    return forward, backward
+
+
+def _view_cost() -> float:
+    """us per view op called natively from Python (median over transpose, select, unsqueeze, view, expand)."""
+    x = torch.randn(4, 8, 16)
+    fs = [lambda: x.transpose(0, 1), lambda: x[:, 0], lambda: x.unsqueeze(0), lambda: x.view(32, 16), lambda: x.expand(2, 4, 8, 16)]
+    empty = _median_time(lambda: None, repeats=30, inner=200)
+    return float(np.median([_median_time(f, repeats=30, inner=200) - empty for f in fs])) * 1e6
+
+
+def _glue(view_us: float) -> tuple[float, float]:
+    """(us per op without gradients, us per autograd op): measured - replayed, per op."""
+    from toolchain.latency.model import tracing
+    from toolchain.latency.replay import measure_ops
+
+    forward, backward = glue_workload()
+    traces = []
+    for work in (forward, backward):
+        with tracing([], keep_inputs=True) as (trace, _):
+            work()
+        traces.append(trace)
+    rounds = []
+    for _ in range(15):                 # interleaved rounds, median: this VM's steal comes in bursts
+        est = []
+        for work, trace in zip((forward, backward), traces):
+            table = measure_ops(trace)
+            t = _median_time(work, repeats=15, inner=3)
+            replayed = sum(view_us * 1e-6 if o.kind == "view" else (table[o.sig] or 0.0) for o in trace.ops)
+            plain = sum(1 for o in trace.ops if not o.autograd and o.kind != "view")
+            grad = sum(1 for o in trace.ops if o.autograd and o.kind != "view")
+            if work is forward:
+                est.append((t - replayed) / max(1, plain) * 1e6)
+            else:
+                est.append((t - replayed - plain * est[0] * 1e-6) / max(1, grad) * 1e6)
+        rounds.append(est)
+    r = np.asarray(rounds)
+    return float(np.median(r[:, 0])), float(np.median(r[:, 1]))
+
+
 def calibrate_host(quiet: bool = True) -> dict:
+    with host_threads():
+        return _calibrate()
+
+
+def _calibrate() -> dict:
     g = torch.Generator().manual_seed(0)
     M, K, N = 2560, 128, 128
     a, b = torch.randn(M, K, generator=g), torch.randn(K, N, generator=g)
@@ -108,7 +234,9 @@ def calibrate_host(quiet: bool = True) -> dict:
     tbig = _median_time(lambda: bigd.copy_(big), repeats=5, inner=2)
     td, tg = _dispatch_cost()
     te = _elementwise_cost(td)
-    return {"fp32_tflops": flops / t32 / 1e12, "fp16_tflops": flops / t16 / 1e12, "int8_tops": flops / t8 / 1e12,
+    view_us = _view_cost()
+    glue, glue_ag = _glue(view_us)
+    return {"glue_us": glue, "glue_autograd_us": glue_ag, "view_us": view_us, "fp32_tflops": flops / t32 / 1e12, "fp16_tflops": flops / t16 / 1e12, "int8_tops": flops / t8 / 1e12,
             "bandwidth_gbps": 2 * src.numel() * 4 / tc / 1e9, "dram_gbps": 2 * big.numel() * 4 / tbig / 1e9,
             "dispatch_us": td, "autograd_op_us": tg, "elementwise_gelems": te, "threads": torch.get_num_threads(), "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "torch": torch.__version__, "shape": [M, K, N]}
@@ -137,7 +265,10 @@ def host_profile_toml(m: dict) -> str:
              f'gflops_per_core = {{ value = {m["fp32_tflops"] * 1e3 / max(1, m["threads"]):.3f}, source = "{src}: FP32 throughput / threads" }}',
              f'op_dispatch_us = {{ value = {m["dispatch_us"]:.3f}, source = "{src}: eager attention + feed-forward block on tiny tensors without gradients, time / aten ops" }}',
              f'elementwise_gelems = {{ value = {m["elementwise_gelems"]:.4f}, source = "{src}: add, mul, exp, GELU, softmax, broadcast mask fill and norm on 81,920 elements, G elements / s after the dispatch cost" }}',
-             f'autograd_op_us = {{ value = {m["autograd_op_us"]:.3f}, source = "{src}: the same block forward with gradients + backward (as the guidance runs), time / aten ops" }}', ""]
+             f'autograd_op_us = {{ value = {m["autograd_op_us"]:.3f}, source = "{src}: the same block forward with gradients + backward (as the guidance runs), time / aten ops" }}',
+             f'view_us = {{ value = {m["view_us"]:.3f}, source = "{src}: a view (transpose, select, unsqueeze, view, expand) called natively, median" }}',
+             f'glue_us = {{ value = {m["glue_us"]:.3f}, source = "{src}: replay glue (signed), held-out eager workload without gradients: (measured - replayed ops) / ops, median of 15 interleaved rounds" }}',
+             f'glue_autograd_us = {{ value = {m["glue_autograd_us"]:.3f}, source = "{src}: replay glue (signed), the same workload forward + backward: per autograd op" }}', ""]
     return "\n".join(lines)
 
 
@@ -152,24 +283,34 @@ def measure_stages(planner, batch, runs: int = 30, warmup: int = 3, seed: int = 
 
     cuda = batch["ego_hist"].is_cuda
     times: dict[str, list[float]] = {}
+    cpu_times: dict[str, list[float]] = {}
 
     @contextlib.contextmanager
     def stage(name):
         if cuda:
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         yield
         if cuda:
             torch.cuda.synchronize()
         times.setdefault(name, []).append(time.perf_counter() - t0)
+        cpu_times.setdefault(name, []).append(time.thread_time() - c0)
 
-    for i in range(warmup):
-        planner.plan(batch, seed=seed + i)
-    times.clear()
-    totals = []
-    for i in range(runs):
-        t0 = time.perf_counter()
-        planner.plan(batch, seed=seed + i, stage=stage)
-        totals.append(time.perf_counter() - t0)
+    ctx = contextlib.nullcontext() if cuda else host_threads()
+    with ctx:
+        for i in range(warmup):
+            planner.plan(batch, seed=seed + i)
+        times.clear()
+        cpu_times.clear()
+        totals, cpu_totals = [], []
+        st0 = steal_ticks()
+        for i in range(runs):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            planner.plan(batch, seed=seed + i, stage=stage)
+            totals.append(time.perf_counter() - t0)
+            cpu_totals.append(time.thread_time() - c0)
+        steal = steal_share(st0, steal_ticks())
     pct = lambda v: {f"p{q}": round(float(np.percentile(v, q)) * 1e3, 3) for q in (50, 90, 99)}  # noqa: E731
-    return {"runs": runs, "warmup": warmup, "stages": {k: pct(v) for k, v in times.items()}, "total": pct(totals)}
+    return {"runs": runs, "warmup": warmup, "threads": None if cuda else HOST_THREADS, "steal_share": steal,
+            "stages": {k: pct(v) for k, v in times.items()}, "total": pct(totals),
+            "cpu_stages": {k: pct(v) for k, v in cpu_times.items()}, "cpu_total": pct(cpu_totals)}

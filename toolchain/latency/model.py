@@ -5,7 +5,7 @@ Tracing (`trace`): a `TorchDispatchMode` sees every aten op the real execution r
 keep the stack of modules, so each op knows the layer it belongs to and, through the deployable's
 layers (`precision` attributes) or a precision map, the precision it runs at; the planner's
 `stage` hook tags each op with its Table VI stage. Views (an output sharing its input's storage)
-cost nothing.
+launch no kernel and move no data; on a CPU they still pay the per-op dispatch.
 
 Pricing (`price`), per op:
     t = launch + max(FLOPs / (peak(precision) x efficiency), bytes / (bandwidth x achievable))
@@ -51,7 +51,7 @@ BYTES = {"int8": 1, "fp16": 2, "fp32": 4}
 @dataclass
 class Op:
     name: str
-    kind: str            # gemm | reduction | move | pointwise
+    kind: str            # gemm | reduction | move | pointwise | view
     flops: float
     bytes_in: float      # at the traced dtypes
     bytes_out: float
@@ -60,6 +60,7 @@ class Op:
     layer: str
     float_fraction: float = 1.0   # share of the bytes that are floating point (rescaled by precision)
     autograd: bool = False        # recorded by autograd (grad mode on) or replayed in a backward pass
+    sig: int = -1                 # index of its signature in `Trace.samples` (when the trace keeps inputs)
 
 
 def _tensors(x):
@@ -97,30 +98,73 @@ def _gemm_flops(func, args, out) -> float:
     return 2.0 * out.numel() * a.shape[-1]
 
 
+def _signature(x):
+    if isinstance(x, torch.Tensor):
+        return ("T", tuple(x.shape), tuple(x.stride()), x.storage_offset(), str(x.dtype), x.device.type)
+    if isinstance(x, (list, tuple)):
+        return tuple(_signature(v) for v in x)
+    if isinstance(x, dict):
+        return tuple((k, _signature(v)) for k, v in sorted(x.items()))
+    return repr(x)
+
+
+def _copy(x):
+    """A copy with the same storage layout (strides, offset, overlap of expanded tensors)."""
+    if isinstance(x, torch.Tensor):
+        st = x.untyped_storage()
+        if st.nbytes() > MAX_SAMPLE_BYTES:
+            raise ValueError("too large to keep")
+        return torch.empty(0, dtype=x.dtype, device=x.device).set_(st.clone(), x.storage_offset(), x.size(), x.stride())
+    if isinstance(x, (list, tuple)):
+        return type(x)(_copy(v) for v in x)
+    if isinstance(x, dict):
+        return {k: _copy(v) for k, v in x.items()}
+    return x
+
+
+MAX_SAMPLE_BYTES = 64 << 20
+
+
 class _Tracer(TorchDispatchMode):
-    def __init__(self, scope):
+    def __init__(self, scope, keep_inputs: bool = False):
         super().__init__()
         self.scope = scope
         self.ops: list[Op] = []
+        self.keep = keep_inputs
+        self.sig_index: dict = {}
+        self.samples: list = []      # per signature: (func, args, kwargs) copies of the first call's inputs, or None
+
+    def _sample(self, func, args, kwargs) -> int:
+        key = (func, _signature(args), _signature(kwargs))
+        i = self.sig_index.get(key)
+        if i is None:
+            try:
+                sample = (func, _copy(args), _copy(kwargs))
+            except (ValueError, RuntimeError):
+                sample = None
+            i = self.sig_index[key] = len(self.samples)
+            self.samples.append(sample)
+        return i
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
+        sig = self._sample(func, args, kwargs) if self.keep else -1     # before the call: in-place ops change inputs
         out = func(*args, **kwargs)
         ins = list(_tensors(args)) + list(_tensors(kwargs))
         outs = list(_tensors(out))
+        view = False
         if outs and ins:
             ptrs = {t.untyped_storage().data_ptr() for t in ins if t.device.type != "meta"}
-            if all(o.untyped_storage().data_ptr() in ptrs for o in outs) and func._overloadpacket.__name__[-1] != "_":
-                return out       # a view: no kernel, no traffic
-        kind = _kind(func)
-        flops = _gemm_flops(func, args, outs[0]) if kind == "gemm" else float(sum(o.numel() for o in outs))
-        b_in = float(sum(t.numel() * t.element_size() for t in ins))
-        b_out = float(sum(o.numel() * o.element_size() for o in outs))
+            view = all(o.untyped_storage().data_ptr() in ptrs for o in outs) and func._overloadpacket.__name__[-1] != "_"
+        kind = "view" if view else _kind(func)     # a view: no kernel, no traffic (a CPU still dispatches it)
+        flops = _gemm_flops(func, args, outs[0]) if kind == "gemm" else 0.0 if view else float(sum(o.numel() for o in outs))
+        b_in = 0.0 if view else float(sum(t.numel() * t.element_size() for t in ins))
+        b_out = 0.0 if view else float(sum(o.numel() * o.element_size() for o in outs))
         fl = [t for t in ins + outs if t.is_floating_point()]
         frac = (sum(t.numel() * t.element_size() for t in fl) / max(1.0, b_in + b_out))
         stage, layer, prec = self.scope.current(kind, func)
         grad = torch.is_grad_enabled() or torch._C._current_graph_task_id() != -1
-        self.ops.append(Op(func._overloadpacket.__name__, kind, flops, b_in, b_out, prec, stage, layer, frac, grad))
+        self.ops.append(Op(func._overloadpacket.__name__, kind, flops, b_in, b_out, prec, stage, layer, frac, grad, sig))
         return out
 
 
@@ -156,6 +200,7 @@ class _Scope:
 @dataclass
 class Trace:
     ops: list[Op] = field(default_factory=list)
+    samples: list = field(default_factory=list)    # with keep_inputs: per op signature, copies of its inputs
 
     def stages(self) -> list[str]:
         seen = []
@@ -166,8 +211,11 @@ class Trace:
 
 
 @contextlib.contextmanager
-def tracing(modules: list[torch.nn.Module], default_precision: str = "fp32", precision_map: dict | None = None):
-    """Trace everything run inside; yields (trace, stage) where `stage(name)` is a context manager."""
+def tracing(modules: list[torch.nn.Module], default_precision: str = "fp32", precision_map: dict | None = None,
+            keep_inputs: bool = False):
+    """Trace everything run inside; yields (trace, stage) where `stage(name)` is a context manager.
+    `keep_inputs` keeps a copy of the inputs of each distinct op signature (shapes, strides, dtypes,
+    arguments) so `toolchain.latency.replay` can time the op in isolation."""
     scope = _Scope(default_precision, precision_map)
     handles = []
 
@@ -188,8 +236,8 @@ def tracing(modules: list[torch.nn.Module], default_precision: str = "fp32", pre
         finally:
             scope.stage = prev
 
-    tracer = _Tracer(scope)
-    trace = Trace(tracer.ops)
+    tracer = _Tracer(scope, keep_inputs)
+    trace = Trace(tracer.ops, tracer.samples)
     try:
         with tracer:
             yield trace, stage
@@ -201,8 +249,8 @@ def tracing(modules: list[torch.nn.Module], default_precision: str = "fp32", pre
 def op_time(op: Op, profile: Profile, device: str, cuda_graphs: bool = False, host_dtype_of=None) -> float:
     """Seconds for one op on `device` ('gpu' or 'cpu') of `profile`."""
     if device == "gpu":
-        if op.kind == "pointwise":
-            return 0.0                                   # fused into the kernel before it
+        if op.kind in ("pointwise", "view"):
+            return 0.0                                   # fused into the kernel before it / no kernel at all
         scale = BYTES[op.precision] / 4.0
         nbytes = (op.bytes_in + op.bytes_out) * (op.float_fraction * scale + (1 - op.float_fraction))
         peak = profile.peak_ops(op.precision) if op.kind == "gemm" else profile.get("compute", "fp32_tflops") * 1e12

@@ -24,6 +24,9 @@ REQUIRED = {"compute": ("int8_tops_dense", "fp16_tflops_dense", "fp32_tflops", "
             "cpu": ("cores", "clock_ghz", "gflops_per_core", "op_dispatch_us")}
 
 
+SIGNED = {"glue_us", "glue_autograd_us"}     # the replay model's residual corrections may be negative
+
+
 @dataclass(frozen=True)
 class Profile:
     name: str
@@ -83,7 +86,9 @@ def load_profile(name_or_path: str | Path) -> Profile:
             if not isinstance(entry, dict) or set(entry) != {"value", "source"}:
                 raise InputError(path, f"[{section}] {key} must be {{ value = ..., source = \"...\" }}")
             v, src = entry["value"], entry["source"]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v == v or v < 0:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v == v or v in (float("inf"), float("-inf")):
+                raise InputError(path, f"[{section}] {key}: value must be a finite number")
+            if v < 0 and key not in SIGNED:
                 raise InputError(path, f"[{section}] {key}: value must be a non-negative number")
             if not isinstance(src, str) or not src.strip():
                 raise InputError(path, f"[{section}] {key}: every number needs its source")

@@ -117,8 +117,9 @@ class Planner:
             raw = model.normalizer.traj_from_model(x)
             traj, valid, _ = make_feasible(raw, ctx_k.ego_speed, self.cfg.selection.limits)
             sel = select(traj, valid, ctx_k, ctx, K, self.cfg.selection)
-        return PlanOutput(plan=sel["plan"], candidates=traj.view(B, K, F, 3), valid=valid.view(B, K), choice=sel["choice"],
-                          fallback=sel["fallback"], cost=sel["cost"], raw=raw.view(B, K, F, 2), guidance_log=log, trace=trace)
+            out = PlanOutput(plan=sel["plan"], candidates=traj.view(B, K, F, 3), valid=valid.view(B, K), choice=sel["choice"],
+                             fallback=sel["fallback"], cost=sel["cost"], raw=raw.view(B, K, F, 2), guidance_log=log, trace=trace)
+        return out
 
 
 STAGES = ("input", "encoder", "denoise", "selection")

@@ -1,0 +1,158 @@
+"""`sddt pipeline`: presets parse, config validation, and the smoke pipeline through the real CLI —
+the run directory, a second call all cache hits, a killed run resuming to the same artifact
+hashes, one stage's config change rerunning only it and those after it, a failed gate exiting 1
+with a JUnit file naming it."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from toolchain.errors import InputError
+from toolchain.pipeline.config import PRESETS, STAGES, load_pipeline_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_preset_parses():
+    for name in PRESETS:
+        cfg = load_pipeline_config(name)
+        assert cfg.preset == name and cfg.validate.profile == "orin-agx-64gb-maxn"
+        assert set(cfg.to_dict()) >= set(STAGES)
+    assert load_pipeline_config("smoke").teacher.preset == "smoke"
+
+
+def test_config_files_are_checked(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('preset = "smoke"\n[teacher]\nsteps = 7\n[quantize.quantize]\ncalib_scenes = 3\n')
+    cfg = load_pipeline_config(None, p)
+    assert cfg.preset == "smoke" and cfg.teacher.steps == 7 and dict(cfg.quantize.quantize)["calib_scenes"] == 3
+    assert dict(cfg.quantize.quantize)["calib_batch"] == 4          # merged over the preset's table
+    for bad, msg in (("[teacher]\nsteps = 7\nlr = 1\n", "unknown keys"), ("[trainer]\nx = 1\n", "unknown table"),
+                     ("[data\n", "not valid TOML")):
+        p.write_text(bad)
+        with pytest.raises(InputError, match=msg) as e:
+            load_pipeline_config(None, p)
+        assert str(p) in e.value.line()
+    with pytest.raises(InputError, match="unknown pipeline preset"):
+        load_pipeline_config("huge")
+
+
+TEST_CONFIG = """preset = "smoke"
+[teacher.train]
+steps = 40
+ckpt_every = 5
+val_every = 20
+[distill]
+report_scenes = 0
+[quantize.quantize]
+calib_scenes = 4
+sensitivity = false
+report_scenes = 2
+[validate]
+closed_loop = false
+student = false
+scenes = 2
+runs = 2
+[gate]
+gates = "{gates}"
+"""
+PASSING_GATES = ('[[gate]]\nname = "latency.total"\nmetric = "latency.target.total_ms"\nmax = 93.0\n'
+                 '[[gate]]\nname = "artifact.ddim_steps"\nmetric = "artifact.ddim_steps"\nmax = 15\n')
+
+
+def sddt(*args, check=True, **kw):
+    r = subprocess.run([sys.executable, "-m", "toolchain.cli", *map(str, args)], capture_output=True, text=True, cwd=REPO, **kw)
+    if check:
+        assert r.returncode in (0, 1), r.stderr
+    return r
+
+
+def _hashes(run: Path) -> dict:
+    from toolchain.atomic import sha256_file
+
+    files = {"teacher": run / "stages/teacher/out/model", "student": run / "stages/distill/out/model",
+             "quantized": run / "stages/quantize/out", "deployable": run / "deployable"}
+    return {k: {f.name: sha256_file(f) for f in sorted(p.glob("*.safetensors"))} for k, p in files.items()}
+
+
+def _statuses(summary: dict) -> dict:
+    return {r["stage"]: r["status"] for r in summary["stages"]}
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_smoke_pipeline_caches_resumes_and_gates(tmp_path):
+    gates = tmp_path / "gates.toml"
+    gates.write_text(PASSING_GATES)
+    cfg = tmp_path / "pipe.toml"
+    cfg.write_text(TEST_CONFIG.format(gates=gates))
+    run = tmp_path / "run"
+    r = sddt("pipeline", "--config", cfg, "--out", run, "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert _statuses(s) == {n: "run" for n in STAGES} and s["exit_code"] == 0 and s["gate"]["passed"]
+    # the run directory as documented
+    for p in ("pipeline.json", "config.json", "deployable/manifest.json", "reports/report.json", "reports/report.md",
+              "reports/gates.json", "reports/gates.md", "reports/junit.xml", "stages/data/out/dataset/manifest.json"):
+        assert (run / p).is_file(), p
+    for n in STAGES:
+        rec = json.loads((run / "stages" / n / "stage.json").read_text())
+        assert rec["status"] == "done" and len(rec["key"]) == 64 and (run / "logs" / f"{n}.log").is_file()
+    prov = json.loads((run / "pipeline.json").read_text())["provenance"]
+    assert {"git_commit", "torch", "seeds"} <= set(prov) and prov["seeds"]["data"] == 1234
+    manifest = json.loads((run / "deployable/manifest.json").read_text())
+    assert len(manifest["timesteps"]) == 15
+    first = _hashes(run)
+    assert all(first.values())
+    # a second call: every stage a cache hit
+    s2 = json.loads(sddt("pipeline", "--config", cfg, "--out", run, "--json").stdout)
+    assert _statuses(s2) == {n: "cached" for n in STAGES}
+    # kill -9 in the middle of teacher training; the next call resumes from its last checkpoint and
+    # ends with the same artifacts as the uninterrupted run
+    proc = subprocess.Popen([sys.executable, "-m", "toolchain.cli", "pipeline", "--config", str(cfg), "--out", str(run),
+                             "--from", "teacher", "--quiet"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpts = run / "stages/teacher/out/checkpoints"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        # the forced teacher has started afresh (its record gone) and written a complete checkpoint
+        if not (run / "stages/teacher/stage.json").exists() and (ckpts / "latest.json").exists():
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the teacher finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (run / "stages/teacher/stage.json").exists()      # never taken for complete
+    s3 = json.loads(sddt("pipeline", "--config", cfg, "--out", run, "--json").stdout)
+    st = _statuses(s3)
+    assert st["data"] == "cached" and st["teacher"] == "resumed"
+    assert next(r for r in s3["stages"] if r["stage"] == "teacher")["numbers"]["resumed_from"] > 0
+    assert _hashes(run) == first
+    # one stage's config changed: it and the stages after it rerun, those before are cache hits
+    cfg.write_text(TEST_CONFIG.format(gates=gates).replace("\nscenes = 2\n", "\nscenes = 3\n"))
+    s4 = json.loads(sddt("pipeline", "--config", cfg, "--out", run, "--json").stdout)
+    assert _statuses(s4) == {"data": "cached", "teacher": "cached", "distill": "cached", "quantize": "cached", "export": "cached",
+                             "validate": "run", "gate": "run"}
+    assert json.loads((run / "reports/report.json").read_text())["fidelity"]["open_loop"]["scenes"] == 3
+    # a gate that fails: exit 1, the JUnit file names it; only the gate stage reran
+    gates.write_text(PASSING_GATES + '[[gate]]\nname = "fidelity.ade_to_teacher"\nmetric = "fidelity.open_loop.ade_m.median"\nmax = 0.0\n')
+    r = sddt("pipeline", "--config", cfg, "--out", run)
+    assert r.returncode == 1 and "fidelity.ade_to_teacher" in r.stdout
+    junit = (run / "reports/junit.xml").read_text()
+    assert 'name="fidelity.ade_to_teacher"' in junit and "<failure" in junit
+    s5 = json.loads((run / "pipeline.json").read_text())
+    assert _statuses(s5)["gate"] == "run" and _statuses(s5)["validate"] == "cached" and s5["exit_code"] == 1
+    # bad input: one line, exit 2; an unknown stage; a damaged upstream output is not taken for complete
+    bad = sddt("pipeline", "--config", cfg, "--out", run, "--only", "nope", check=False)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "unknown stage" in bad.stderr
+    (run / "stages/export/out/weights.safetensors").write_bytes(b"damaged")
+    s6 = json.loads(sddt("pipeline", "--config", cfg, "--out", run, "--only", "export", "--json").stdout)
+    assert _statuses(s6) == {"export": "run"}
+    assert _hashes(run) == first

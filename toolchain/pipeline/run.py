@@ -1,0 +1,498 @@
+"""The pipeline runner: stages, content-addressed caching, resume, the run directory.
+
+Run directory (`--out RUNDIR`, default runs/default):
+
+    RUNDIR/pipeline.json        provenance and the last call's summary: resolved config, seeds,
+                                versions, git commit, per stage: status, cached or run, time, key,
+                                output digest, key numbers; the gate result and the exit code
+    RUNDIR/config.json          the resolved configuration (preset + --config + flags)
+    RUNDIR/logs/<stage>.log     one per stage: its summary, or the traceback of an internal error
+    RUNDIR/stages/<stage>/      stage.json (the completion record, written last) and out/ (the
+                                artifact): data/out/{logs,dataset}, teacher/out/model,
+                                distill/out/{model,report.json}, quantize/out, export/out (the
+                                deployable), validate/out/{report.json,report.md},
+                                gate/out/{gates.json,gates.md,junit.xml}
+    RUNDIR/deployable           a relative link to stages/export/out
+    RUNDIR/reports/             copies of the validate report and the gate outputs
+
+Caching: a stage's key is the SHA-256 of its name, its code version, its config (the stage's TOML
+table, resolved) and the output digests of the stages it reads. A stage is complete only when its
+stage.json exists, names the current key, and its outputs still hash to the digest it recorded; so
+a stage reruns when its config or an upstream artifact changed, and a half-written or edited output
+is never taken for complete. `--force` reruns everything, `--from STAGE` that stage and those after
+it, `--only STAGE` one stage (its inputs must be complete).
+
+Resume: teacher training and distillation write checkpoints into their out/ as they go and continue
+from the last one when the stage reruns under the same key (`kill -9` included); out/ of an
+older key is removed first. The other stages write their outputs atomically (a temporary directory
+renamed into place) and rerun from the start.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+import traceback
+from dataclasses import asdict, replace
+from pathlib import Path
+
+from toolchain import __version__
+from toolchain.atomic import atomic_file, finite, sha256_file, write_json
+from toolchain.errors import InputError
+from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
+
+# bump a stage's version when its code changes what it writes: old cache entries then rerun
+STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "validate": 1, "gate": 1}
+UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "quantize": ("data", "distill"),
+            "export": ("quantize",), "validate": ("data", "teacher", "distill", "export"), "gate": ("validate",)}
+
+
+class InternalStageError(Exception):
+    def __init__(self, stage: str, log: Path, exc: BaseException):
+        super().__init__(f"stage {stage} failed: {type(exc).__name__}: {exc} (traceback in {log})")
+        self.stage, self.log = stage, log
+
+
+def digest_tree(paths: list[Path], root: Path) -> str:
+    """SHA-256 over (relative path, file SHA-256) of every file under `paths`, sorted."""
+    h = hashlib.sha256()
+    files = []
+    for p in paths:
+        if p.is_file():
+            files.append(p)
+        elif p.is_dir():
+            files += [f for f in p.rglob("*") if f.is_file() and not f.name.endswith(".partial")]
+        else:
+            raise FileNotFoundError(p)
+    for f in sorted(files, key=lambda f: f.relative_to(root).as_posix()):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + sha256_file(f).encode() + b"\n")
+    return h.hexdigest()
+
+
+def _canon(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def git_commit() -> str | None:
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                           timeout=10)
+        if r.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).resolve().parent,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return r.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+# ---- the stages ---------------------------------------------------------------------------------------
+class Stage:
+    """One pipeline stage: reads upstream artifacts (paths), writes its own into `out`."""
+    name = ""
+    resumable = False
+
+    def __init__(self, run: "Pipeline"):
+        self.run = run
+        self.cfg = run.cfg.stage(self.name)
+        self.dir = run.root / "stages" / self.name
+        self.out = self.dir / "out"
+
+    def artifact_paths(self) -> list[Path]:
+        return [self.out]
+
+    def execute(self, quiet: bool) -> dict:      # returns the key numbers for the summary
+        raise NotImplementedError
+
+    def resolved(self) -> dict:
+        """What the key hashes besides the upstream digests: the resolved config."""
+        return key_dict(self.cfg)
+
+    def path(self, stage: str, *parts) -> Path:
+        return self.run.root / "stages" / stage / "out" / Path(*parts) if parts else self.run.root / "stages" / stage / "out"
+
+
+class DataStage(Stage):
+    name = "data"
+
+    def artifact_paths(self):
+        return [self.out / "dataset"] + sorted((self.out / "logs").glob("*.mcap"))
+
+    def _configs(self):
+        from toolchain.dataset.build import BuildConfig
+        from toolchain.dataset.features import FeatureConfig
+        from toolchain.synth.config import SynthConfig
+
+        c = self.cfg
+        try:
+            scfg = SynthConfig(seed=c.seed, minutes=c.minutes, log_seconds=c.log_seconds, foxglove_topics=c.foxglove_topics)
+            bcfg = BuildConfig(features=FeatureConfig(stride=c.stride, max_agents=c.max_agents), val_fraction=c.val_fraction,
+                               test_fraction=c.test_fraction, split_seed=c.split_seed)
+        except (TypeError, ValueError) as e:
+            raise InputError(self.run.where, f"[data] {e}") from None
+        return scfg, bcfg
+
+    def resolved(self):
+        self._configs()                      # bad values are bad input before anything is removed
+        return key_dict(self.cfg)
+
+    def execute(self, quiet):
+        from toolchain.dataset.build import build
+        from toolchain.synth.generate import synth
+
+        c = self.cfg
+        scfg, bcfg = self._configs()
+        # in place (the dataset records where its logs are); out/ was emptied before, and the stage
+        # counts as complete only once stage.json is written after both
+        s = synth(scfg, self.out / "logs", workers=c.workers, quiet=quiet)
+        m = build(self.out / "logs", self.out / "dataset", bcfg, workers=c.workers, quiet=quiet)
+        return {"logs": len(s["logs"]), "minutes": s["driving_minutes"],
+                **{f"{k}_samples": v["samples"] for k, v in m["splits"].items()}}
+
+
+def _teacher_cfg(c):
+    from teacher.config import ModelConfig
+    from teacher.train import TrainConfig, _from, effective_config
+
+    model, tcfg = effective_config(c.preset, None, c.steps)
+    model = dict(model, **dict(c.model))
+    bad = set(dict(c.model)) - {f for f in ModelConfig.__dataclass_fields__}
+    if bad:
+        raise InputError(None, f"[teacher.model] unknown keys {sorted(bad)}")
+    if c.train:
+        tcfg = _from(TrainConfig, dict(asdict(tcfg), **dict(c.train)), "[teacher.train]")
+    return model, tcfg
+
+
+class TeacherStage(Stage):
+    name = "teacher"
+    resumable = True
+
+    def artifact_paths(self):
+        return [self.out / "model"]
+
+    def resolved(self):
+        model, tcfg = _teacher_cfg(self.cfg)
+        return {"model": model, "train": asdict(tcfg)}
+
+    def execute(self, quiet):
+        from teacher.train import train
+
+        model, tcfg = _teacher_cfg(self.cfg)
+        s = train(self.path("data", "dataset"), self.out, model, tcfg, resume=True, device=self.cfg.device, quiet=quiet)
+        return {"steps": s["steps"], "resumed_from": s["resumed_from"], "parameters": s.get("parameters"),
+                "loss": s.get("final_loss"), "val_loss": s.get("val_loss")}
+
+
+def _distill_cfg(c):
+    from student.config import DistillConfig, load_distill_preset
+    from teacher.train import TrainConfig, _from
+
+    sizes, tcfg, dcfg = load_distill_preset(c.preset, None)
+    sizes = dict(sizes, **dict(c.student))
+    if c.steps is not None:
+        tcfg = replace(tcfg, steps=c.steps)
+    if c.train:
+        tcfg = _from(TrainConfig, dict(asdict(tcfg), **dict(c.train)), "[distill.train]")
+    if c.distill:
+        dcfg = _from(DistillConfig, dict(asdict(dcfg), **dict(c.distill)), "[distill.distill]")
+    return sizes, tcfg, dcfg
+
+
+class DistillStage(Stage):
+    name = "distill"
+    resumable = True
+
+    def artifact_paths(self):
+        return [self.out / "model"]
+
+    def resolved(self):
+        sizes, tcfg, dcfg = _distill_cfg(self.cfg)
+        return {"student": sizes, "train": asdict(tcfg), "distill": asdict(dcfg), "report_scenes": self.cfg.report_scenes,
+                "report_ddpm": self.cfg.report_ddpm}
+
+    def execute(self, quiet):
+        from student.distill import distill
+        from student.report import distill_report
+        from teacher.train import load_model
+        from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+
+        sizes, tcfg, dcfg = _distill_cfg(self.cfg)
+        teacher_dir = self.path("teacher", "model")
+        s = distill(teacher_dir, self.path("data", "dataset"), self.out, sizes, tcfg, dcfg, resume=True, device=self.cfg.device,
+                    quiet=quiet, cache_dir=self.dir / "cache")
+        out = {"steps": s["steps"], "resumed_from": s["resumed_from"], "parameters": s.get("parameters"), "val_loss": s.get("val_loss")}
+        if self.cfg.report_scenes > 0:
+            teacher, tmeta = load_model(teacher_dir)
+            student, _ = load_model(self.out / "model")
+            rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), self.path("data", "dataset"),
+                                 scenes=self.cfg.report_scenes, teacher_ddpm=self.cfg.report_ddpm, quiet=quiet)
+            write_json(self.out / "report.json", rep)
+            fid = rep.get("fidelity", {}).get("student_ddim15_vs_teacher_ddim15", {})
+            out.update(ratio_parameters=rep["ratios"]["parameters"], ade_to_teacher_ddim15=fid.get("ade"))
+        return out
+
+
+class QuantizeStage(Stage):
+    name = "quantize"
+
+    def _qcfg(self):
+        from quant.config import QuantConfig
+
+        try:
+            return QuantConfig.from_dict(dict(self.cfg.quantize))
+        except (TypeError, ValueError) as e:
+            raise InputError(self.run.where, f"[quantize.quantize] {e}") from None
+
+    def resolved(self):
+        return self._qcfg().to_dict()
+
+    def execute(self, quiet):
+        from quant.artifact import quantize
+
+        s = quantize(self.path("distill", "model"), self.path("data", "dataset"), self.out, self._qcfg(), quiet=quiet)
+        f = s["fidelity"]["emulated_vs_fp32_student"]
+        return {"int8_layers": s["precision_counts"]["int8"], "fp16_layers": s["precision_counts"]["fp16"],
+                "ade_to_student_median_m": f["ade"]["median"], "size_ratio": s["size"]["ratio"]}
+
+
+class ExportStage(Stage):
+    name = "export"
+
+    def execute(self, quiet):
+        from quant.artifact import export
+
+        s = export(self.path("quantize"), self.out, quiet=quiet)
+        m = json.loads((self.out / "manifest.json").read_text())
+        return {"weights_bytes": s["files"]["weights.safetensors"], "ddim_steps": len(m["timesteps"]),
+                "manifest_sha256": m["manifest_sha256"][:16]}
+
+
+class ValidateStage(Stage):
+    name = "validate"
+
+    def resolved(self):
+        from toolchain.latency.profiles import load_profile
+
+        load_profile(self.cfg.profile)       # an unknown target is bad input before anything is removed
+        return key_dict(self.cfg)
+
+    def execute(self, quiet):
+        from toolchain.validate import validate
+
+        c = self.cfg
+        r = validate(self.path("export"), self.path("teacher", "model"), self.path("data", "dataset"), c.profile, self.out,
+                     student_path=self.path("distill", "model") if c.student else None, scenes=c.scenes, runs=c.runs,
+                     closed_loop=c.closed_loop, per_log=c.per_log, duration=c.duration, quiet=quiet, seed=c.seed)
+        t = r["latency"]["target"] or {}
+        out = {"ade_to_teacher_median_m": r["fidelity"]["open_loop"]["ade_m"]["median"],
+               f"predicted_total_ms[{c.profile}]": t.get("total_ms")}
+        cl = r["fidelity"].get("closed_loop")
+        if cl:
+            out.update(pdms=cl["deployable"]["pdms"], pdms_delta=cl["delta"]["pdms"])
+        return out
+
+
+class GateStage(Stage):
+    name = "gate"
+
+    def _files(self):
+        g = self.cfg.gates or None
+        b = self.run.baseline or self.cfg.baseline or None
+        return (Path(g) if g else None), (Path(b) if b else None)
+
+    def resolved(self):
+        from toolchain.gate import load_gates
+
+        g, b = self._files()
+        gates = load_gates(g)
+        if b is not None and not b.is_file():
+            raise InputError(b, "no such baseline report")
+        return {"gates_sha256": sha256_file(gates["path"]), "baseline_sha256": sha256_file(b) if b else None}
+
+    def execute(self, quiet):
+        from toolchain.atomic import atomic_dir
+        from toolchain.gate import evaluate_gates, load_gates, read_report, write_gate_outputs
+
+        g, b = self._files()
+        gates = load_gates(g)
+        report = self.path("validate", "report.json")
+        results = evaluate_gates(read_report(report), gates, read_report(b) if b else None)
+        with atomic_dir(self.out) as tmp:
+            obj = write_gate_outputs(tmp, results, {"report": str(report), "gates_file": gates["path"],
+                                                    "baseline": None if b is None else str(b)})
+        return {"passed": obj["passed"], "failed": obj["failed"], "gates": len(results)}
+
+
+STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, ValidateStage, GateStage)}
+
+
+# ---- the runner -----------------------------------------------------------------------------------------
+class Pipeline:
+    def __init__(self, cfg: PipelineConfig, root: str | Path, where: str = "pipeline config", baseline: str | None = None):
+        self.cfg, self.root, self.where = cfg, Path(root), where
+        self.baseline = baseline
+        self.stages = {n: STAGE_IMPL[n](self) for n in STAGES}
+
+    def record(self, name: str) -> dict | None:
+        p = self.stages[name].dir / "stage.json"
+        try:
+            return json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+
+    def key(self, name: str, digests: dict) -> str:
+        st = self.stages[name]
+        body = {"stage": name, "version": STAGE_VERSION[name], "toolchain": __version__, "config": st.resolved(),
+                "inputs": {u: digests[u] for u in UPSTREAM[name]}}
+        return hashlib.sha256(_canon(body).encode()).hexdigest()
+
+    def complete(self, name: str, key: str) -> dict | None:
+        """The stage's record if it is complete under `key` and its outputs still hash as recorded."""
+        rec = self.record(name)
+        if not rec or rec.get("key") != key or rec.get("status") != "done":
+            return None
+        try:
+            if digest_tree(self.stages[name].artifact_paths(), self.stages[name].out) != rec.get("digest"):
+                return None
+        except FileNotFoundError:
+            return None
+        return rec
+
+    def run(self, only: str | None = None, start: str | None = None, force: bool = False, quiet: bool = False,
+            progress=print) -> dict:
+        for s in (only, start):
+            if s is not None and s not in STAGES:
+                raise InputError(None, f"unknown stage {s!r} (the stages are {', '.join(STAGES)})")
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / "logs").mkdir(exist_ok=True)
+        t_all = time.perf_counter()
+        write_json(self.root / "config.json", self.cfg.to_dict())
+        digests: dict[str, str] = {}
+        rows = []
+        first_forced = STAGES.index(start) if start else (0 if force else len(STAGES))
+        for i, name in enumerate(STAGES):
+            st = self.stages[name]
+            missing = [u for u in UPSTREAM[name] if u not in digests]
+            key = self.key(name, digests) if not missing else None
+            rec = self.complete(name, key) if key else None
+            skip = only is not None and name != only
+            if skip:
+                if rec is None and STAGES.index(name) < STAGES.index(only):
+                    raise InputError(self.root, f"--only {only}: the upstream stage {name} is not complete (run the pipeline first)")
+                if rec is not None:
+                    digests[name] = rec["digest"]
+                if STAGES.index(name) > STAGES.index(only):
+                    break
+                continue
+            tag = f"[{i + 1}/{len(STAGES)}] {name}"
+            if rec is not None and i < first_forced:
+                digests[name] = rec["digest"]
+                rows.append(dict(stage=name, status="cached", seconds=rec["seconds"], numbers=rec["numbers"], key=key))
+                if not quiet:
+                    progress(f"{tag}: cached ({rec['seconds']:.0f} s when it ran; key {key[:12]})")
+                continue
+            if not quiet:
+                progress(f"{tag}: running")
+            rec = self._execute(st, key, quiet, fresh=rec is not None)     # forced: not resumed
+            digests[name] = rec["digest"]
+            rows.append(dict(stage=name, status="resumed" if rec["numbers"].get("resumed_from") else "run",
+                             seconds=rec["seconds"], numbers=rec["numbers"], key=key))
+            if not quiet:
+                progress(f"{tag}: done in {rec['seconds']:.1f} s")
+        self._links()
+        gate = next((r for r in rows if r["stage"] == "gate"), None)
+        gate_failed = bool(gate and not gate["numbers"]["passed"])
+        summary = {"kind": "sdd-pipeline-run", "run_dir": str(self.root), "preset": self.cfg.preset,
+                   "config_sources": list(self.cfg.sources), "stages": rows, "wall_s": round(time.perf_counter() - t_all, 1),
+                   "gate": gate["numbers"] if gate else None, "exit_code": 1 if gate_failed else 0,
+                   "deployable": str(self.root / "deployable") if (self.root / "deployable").exists() else None,
+                   "provenance": self.provenance()}
+        write_json(self.root / "pipeline.json", summary)
+        return summary
+
+    def _execute(self, st: Stage, key: str, quiet: bool, fresh: bool = False) -> dict:
+        log = self.root / "logs" / f"{st.name}.log"
+        started = st.dir / "started.json"
+        st.dir.mkdir(parents=True, exist_ok=True)
+        prev = None
+        try:
+            prev = json.loads(started.read_text()).get("key")
+        except (OSError, json.JSONDecodeError):
+            pass
+        (st.dir / "stage.json").unlink(missing_ok=True)      # no longer complete, whatever happens next
+        if fresh or prev != key or not st.resumable:
+            shutil.rmtree(st.out, ignore_errors=True)        # never resume from another config's checkpoints
+        write_json(started, {"key": key, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+        t0 = time.perf_counter()
+        try:
+            numbers = finite(st.execute(quiet))
+        except InputError:
+            raise
+        except Exception as e:
+            with atomic_file(log, "w") as f:
+                f.write("".join(traceback.format_exception(e)))
+            raise InternalStageError(st.name, log, e) from e
+        seconds = round(time.perf_counter() - t0, 1)
+        rec = {"stage": st.name, "status": "done", "key": key, "digest": digest_tree(st.artifact_paths(), st.out),
+               "seconds": seconds, "numbers": numbers, "config": st.resolved(),
+               "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        write_json(st.dir / "stage.json", rec)
+        with atomic_file(log, "w") as f:
+            f.write(json.dumps(rec, indent=2, sort_keys=True, default=str) + "\n")
+        return rec
+
+    def _links(self):
+        export = self.root / "stages" / "export" / "out"
+        link = self.root / "deployable"
+        if export.is_dir() and not link.exists():
+            tmp = self.root / ".deployable.partial"
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(Path("stages") / "export" / "out")
+            os.replace(tmp, link)
+        reports = self.root / "reports"
+        for src in (self.root / "stages" / "validate" / "out" / "report.json", self.root / "stages" / "validate" / "out" / "report.md",
+                    *[self.root / "stages" / "gate" / "out" / n for n in ("gates.json", "gates.md", "junit.xml")]):
+            if src.is_file():
+                with atomic_file(reports / src.name, "wb") as f:
+                    f.write(src.read_bytes())
+
+    def provenance(self) -> dict:
+        import numpy
+        import torch
+
+        seeds = {"data": self.cfg.data.seed, "split": self.cfg.data.split_seed, "validate": self.cfg.validate.seed}
+        for name, fn in (("teacher", _teacher_cfg), ("distill", _distill_cfg)):
+            try:
+                seeds[name] = fn(self.cfg.stage(name))[1].seed
+            except (InputError, AttributeError):
+                pass
+        try:
+            from quant.config import QuantConfig
+
+            seeds["quantize"] = QuantConfig.from_dict(dict(self.cfg.quantize.quantize)).seed
+        except (TypeError, ValueError):
+            pass
+        return {"git_commit": git_commit(), "toolchain": __version__, "python": sys.version.split()[0], "torch": torch.__version__,
+                "numpy": numpy.__version__, "platform": platform.platform(), "seeds": seeds,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def summary_table(s: dict) -> str:
+    lines = [f"pipeline {s['preset']} in {s['run_dir']}: {s['wall_s']} s", "",
+             f"{'stage':<10} {'status':<8} {'seconds':>8}  key numbers"]
+    for r in s["stages"]:
+        nums = ", ".join(f"{k} {v}" for k, v in r["numbers"].items() if v is not None and k != "failed")
+        lines.append(f"{r['stage']:<10} {r['status']:<8} {r['seconds']:>8.1f}  {nums}")
+    g = s.get("gate")
+    if g:
+        lines += ["", "gates: PASS" if g["passed"] else f"gates: FAIL: {', '.join(g['failed'])}"]
+    if s.get("deployable"):
+        lines.append(f"deployable: {s['deployable']}; reports: {Path(s['run_dir']) / 'reports'}")
+    return "\n".join(lines)
