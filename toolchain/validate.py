@@ -7,8 +7,9 @@ teacher's (DDIM-15, same noise, K = 16, dynamic guidance) on val scenes, ADE / F
 the test split, the evaluation's metrics side by side with their deltas (deployable - teacher);
 the style ordering of mean speed (aggressive > normal > conservative) in the deployable's rollouts.
 Latency: per Table VI stage, one scene, K = 16. Host: measured p50 / p90 / p99 on the real path
-(integer kernels; FP16 layers in FP32, see the quantization section) and predicted with the
-`host` profile from a trace of that same path, with the error per stage, for the deployable, the
+(integer kernels; FP16 layers in FP32, see the quantization section), one thread, as thread CPU
+time and wall time, and predicted from a trace of that same path by the op-replay host model and
+by the roofline on the `host` profile, with the errors per stage, for the deployable, the
 teacher and (if given) the student. Target: the deployable traced in its deployed form (INT8
 products, FP16 elsewhere, pointwise work fused) and priced on every profile, eager and with CUDA
 graphs; the requested profile is `latency.target`.

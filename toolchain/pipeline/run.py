@@ -30,6 +30,7 @@ renamed into place) and rerun from the start.
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import json
 import os
@@ -93,7 +94,7 @@ def git_commit() -> str | None:
 
 
 # ---- the stages ---------------------------------------------------------------------------------------
-class Stage:
+class Stage(abc.ABC):
     """One pipeline stage: reads upstream artifacts (paths), writes its own into `out`."""
     name = ""
     resumable = False
@@ -107,8 +108,9 @@ class Stage:
     def artifact_paths(self) -> list[Path]:
         return [self.out]
 
-    def execute(self, quiet: bool) -> dict:      # returns the key numbers for the summary
-        raise NotImplementedError
+    @abc.abstractmethod
+    def execute(self, quiet: bool) -> dict:
+        """Run the stage into `self.out`; returns its key numbers for the summary."""
 
     def resolved(self) -> dict:
         """What the key hashes besides the upstream digests: the resolved config."""
