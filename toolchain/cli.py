@@ -274,22 +274,18 @@ def cmd_validate(args) -> int:
 
 def cmd_gate(args) -> int:
     from toolchain.errors import EXIT_GATE_FAILED
-    from toolchain.gate import evaluate_gates, load_gates, read_report, write_gate_outputs
+    from toolchain.gate import read_report, run_gates
 
-    report = read_report(args.report)
     if args.write_baseline is not None:
         from toolchain.atomic import write_json
 
-        write_json(args.write_baseline, report)
+        write_json(args.write_baseline, read_report(args.report))
         _emit(args, {"baseline": str(args.write_baseline)}, f"wrote baseline {args.write_baseline} from {args.report}")
         return EXIT_OK
     if args.out is None:
         raise InputError(None, "sddt gate needs --out (or --write-baseline FILE)")
-    gates = load_gates(args.gates)
-    baseline = read_report(args.baseline) if args.baseline is not None else None
-    results = evaluate_gates(report, gates, baseline)
-    obj = write_gate_outputs(args.out, results, {"report": str(args.report), "gates_file": gates["path"],
-                                                  "baseline": None if args.baseline is None else str(args.baseline)})
+    obj = run_gates(args.report, args.out, args.gates, args.baseline)
+    results = obj["gates"]
     failed = obj["failed"]
     _emit(args, obj, (f"gates: PASS ({len(results)} of {len(results)})" if not failed else
                       f"gates: FAIL: {', '.join(failed)} ({len(results) - len(failed)} of {len(results)} passed)")

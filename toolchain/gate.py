@@ -136,6 +136,18 @@ def write_gate_outputs(out: str | Path, results: list[dict], meta: dict) -> dict
     return obj
 
 
+def run_gates(report_path: str | Path, out: str | Path, gates_path: str | Path | None = None,
+              baseline_path: str | Path | None = None) -> dict:
+    """Read the report (and baseline), evaluate the gates file, write gates.json / gates.md /
+    junit.xml into `out`; returns the gates.json object (with `gates`: every result)."""
+    report = read_report(report_path)
+    gates = load_gates(gates_path)
+    baseline = read_report(baseline_path) if baseline_path is not None else None
+    results = evaluate_gates(report, gates, baseline)
+    return write_gate_outputs(out, results, {"report": str(report_path), "gates_file": gates["path"],
+                                             "baseline": None if baseline_path is None else str(baseline_path)})
+
+
 def read_report(path: str | Path) -> dict:
     path = Path(path)
     try:

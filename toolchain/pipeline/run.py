@@ -320,16 +320,12 @@ class GateStage(Stage):
 
     def execute(self, quiet):
         from toolchain.atomic import atomic_dir
-        from toolchain.gate import evaluate_gates, load_gates, read_report, write_gate_outputs
+        from toolchain.gate import run_gates
 
         g, b = self._files()
-        gates = load_gates(g)
-        report = self.path("validate", "report.json")
-        results = evaluate_gates(read_report(report), gates, read_report(b) if b else None)
         with atomic_dir(self.out) as tmp:
-            obj = write_gate_outputs(tmp, results, {"report": str(report), "gates_file": gates["path"],
-                                                    "baseline": None if b is None else str(b)})
-        return {"passed": obj["passed"], "failed": obj["failed"], "gates": len(results)}
+            obj = run_gates(self.path("validate", "report.json"), tmp, g, b)
+        return {"passed": obj["passed"], "failed": obj["failed"], "gates": len(obj["gates"])}
 
 
 STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, ValidateStage, GateStage)}
