@@ -25,7 +25,8 @@ def sddt(*args, check=True):
 
 @pytest.mark.parametrize("argv", [[], ["data"], ["data", "synth"], ["data", "build"], ["data", "inspect"], ["data", "validate"],
                                   ["train-teacher"], ["distill"], ["quantize"], ["export"], ["profile"], ["profile", "list"],
-                                  ["profile", "show"], ["profile", "calibrate"], ["validate"], ["gate"], ["plan"], ["evaluate"]])
+                                  ["profile", "show"], ["profile", "calibrate"], ["validate"], ["gate"], ["plan"], ["evaluate"],
+                                  ["viz"], ["pipeline"]])
 def test_help_everywhere(argv):
     r = sddt(*argv, "--help")
     assert "usage: sddt" in r.stdout
@@ -145,6 +146,10 @@ def test_quantize_export_then_plan_and_evaluate_the_deployable(smoke_run, datase
     r = json.loads(sddt("plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "p.mcap",
                         "--every", "40", "--candidates", "4", "--json", "--quiet").stdout)
     assert r["frames"] > 0 and (tmp_path / "p.mcap").exists()
+    v = json.loads(sddt("viz", "--log", one_log, "--model", out_dir / "model", "--artifact", art, "--out", tmp_path / "viz",
+                        "--every", "80", "--candidates", "4", "--json", "--quiet").stdout)      # teacher and deployable side by side
+    assert set(v["models"]) == {"teacher", "deployable"} and (tmp_path / "viz" / "models.png").is_file()
+    assert v["recording"]["models"] == ["teacher", "deployable"]
     r = sddt("evaluate", "--artifact", art, "--model", out_dir / "model", "--data", dataset_dir, "--planners", "sdd",
              "--duration", "2", "--candidates", "4", "--json", "--quiet")
     assert {"teacher DDIM-15", "deployable INT8/FP16 DDIM-15"} <= set(json.loads(r.stdout)["planners"])

@@ -101,8 +101,13 @@ def test_smoke_pipeline_caches_resumes_and_gates(tmp_path):
     assert _statuses(s) == {n: "run" for n in STAGES} and s["exit_code"] == 0 and s["gate"]["passed"]
     # the run directory as documented
     for p in ("pipeline.json", "config.json", "deployable/manifest.json", "reports/report.json", "reports/report.md",
-              "reports/gates.json", "reports/gates.md", "reports/junit.xml", "stages/data/out/dataset/manifest.json"):
+              "reports/gates.json", "reports/gates.md", "reports/junit.xml", "stages/data/out/dataset/manifest.json",
+              "stages/viz/out/planner.rrd", "reports/viz/styles.png", "reports/viz/models.png", "reports/figures/open_loop_worst_1.png"):
         assert (run / p).is_file(), p
+    report_md = (run / "reports/report.md").read_text()
+    assert "![" in report_md and "(figures/open_loop_worst_1.png)" in report_md      # the report embeds its renders
+    viz_rec = json.loads((run / "stages/viz/stage.json").read_text())["numbers"]
+    assert viz_rec["calls"] > 0 and set(viz_rec["styles_mean_speed"]) == {"aggressive", "normal", "conservative"}
     for n in STAGES:
         rec = json.loads((run / "stages" / n / "stage.json").read_text())
         assert rec["status"] == "done" and len(rec["key"]) == 64 and (run / "logs" / f"{n}.log").is_file()
@@ -139,7 +144,7 @@ def test_smoke_pipeline_caches_resumes_and_gates(tmp_path):
     cfg.write_text(TEST_CONFIG.format(gates=gates).replace("\nscenes = 2\n", "\nscenes = 3\n"))
     s4 = json.loads(sddt("pipeline", "--config", cfg, "--out", run, "--json").stdout)
     assert _statuses(s4) == {"data": "cached", "teacher": "cached", "distill": "cached", "quantize": "cached", "export": "cached",
-                             "validate": "run", "gate": "run"}
+                             "viz": "cached", "validate": "run", "gate": "run"}
     assert json.loads((run / "reports/report.json").read_text())["fidelity"]["open_loop"]["scenes"] == 3
     # a gate that fails: exit 1, the JUnit file names it; only the gate stage reran
     gates.write_text(PASSING_GATES + '[[gate]]\nname = "fidelity.ade_to_teacher"\nmetric = "fidelity.open_loop.ade_m.median"\nmax = 0.0\n')

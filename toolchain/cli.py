@@ -373,6 +373,38 @@ def cmd_plan(args) -> int:
     return EXIT_OK
 
 
+# ---- viz ----------------------------------------------------------------------------------------------
+def cmd_viz(args) -> int:
+    from teacher.train import load_model
+    from toolchain.viz.run import viz
+
+    planners, metas, info = {}, [], []
+    for path in [p for p in (args.model, args.student) if p is not None]:
+        model, meta = load_model(path, device=args.device or "cpu")
+        name = meta["kind"].replace("sdd-", "")
+        if name in planners:
+            raise InputError(path, f"two {name} checkpoints given; --model takes the teacher, --student the student")
+        planners[name] = _planner_from_args(args, model, meta)
+        metas.append(meta)
+        info.append(f"{name}: `{path}`")
+    if args.artifact is not None:
+        model, meta = _load_deployable(args, args.artifact)
+        planners["deployable"] = _planner_from_args(args, model, meta)
+        metas.append(meta)
+        info.append(f"deployable: `{args.artifact}` (manifest {meta['manifest_sha256'][:12]})")
+    if not planners:
+        raise InputError(None, "give at least one of --model, --student, --artifact")
+    if any(m["features"] != metas[0]["features"] for m in metas):
+        raise InputError(args.artifact or args.student, "the models were trained on different feature configurations")
+    order = {"teacher": 0, "student": 1, "deployable": 2}
+    planners = dict(sorted(planners.items(), key=lambda kv: order.get(kv[0], 3)))
+    s = viz(args.log, args.out, planners, metas[0]["features"], style=args.style, every=args.every, focus=args.frame,
+            seed=args.seed, quiet=args.quiet, info="; ".join(info))
+    _emit(args, s, f"wrote {', '.join(str(args.out / f) for f in s['files'].values())} ({s['recording']['calls']} planning "
+                   f"calls, focus frame {s['focus_frame']}); open the recording with `rerun {args.out / s['files']['rrd']}`")
+    return EXIT_OK
+
+
 # ---- evaluate ----------------------------------------------------------------------------------------
 def cmd_evaluate(args) -> int:
     from toolchain.atomic import write_json
@@ -417,10 +449,26 @@ def cmd_evaluate(args) -> int:
             planners["constant-velocity"] = ConstantVelocityPlanner()
         else:
             planners["log-replay"] = LogReplayPlanner()
+    if (args.rrd or args.render) and args.mode != "closed":
+        raise InputError(None, "--rrd and --render record closed-loop rollouts: use --mode closed")
+    kept: list = []
+    sink = None if not (args.rrd or args.render) else (lambda name, roll, rows: kept.extend((name, r) for r in roll))
     res = evaluate(planners, args.data, args.split, mode=args.mode, style=args.style, duration=args.duration,
                    reactive=args.reactive, seed=args.seed, logs_dir=args.logs, quiet=args.quiet,
-                   record_dir=args.record, per_log=args.per_log)
+                   record_dir=args.record, per_log=args.per_log, rollout_sink=sink)
     res["note"] = note
+    if args.rrd:
+        from toolchain.viz.recording import record_rollouts
+
+        res["rrd"] = record_rollouts(args.rrd, kept)
+    if args.render:
+        from toolchain.viz.figures import rollout_png
+        from toolchain.evaluation.record import safe_name
+
+        by_sc: dict = {}
+        for name, r in kept:
+            by_sc.setdefault(r.scenario.name, {})[name] = r
+        res["renders"] = [str(rollout_png(args.render / f"{safe_name(n)}.png", rs, title=f"closed loop: {n}")) for n, rs in by_sc.items()]
     from toolchain.atomic import finite
 
     res = finite(res)
@@ -522,6 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_quantize(sub)
     _add_validate(sub)
     _add_plan(sub)
+    _add_viz(sub)
     _add_evaluate(sub)
     return p
 
@@ -555,6 +604,10 @@ def _add_evaluate(sub) -> None:
     e.add_argument("--out", type=Path, default=None, help="also write evaluation.json and evaluation.md here")
     e.add_argument("--record", type=Path, default=None,
                    help="closed loop: write every rollout (ego, agents, each step's plan, Foxglove views) to RECORD/<planner>/<scenario>.mcap")
+    e.add_argument("--rrd", type=Path, default=None,
+                   help="closed loop: record every rollout into one rerun recording (rollout/<planner>/<scenario>/...)")
+    e.add_argument("--render", type=Path, default=None,
+                   help="closed loop: one BEV PNG per scenario with every planner's rollout, in RENDER/<scenario>.png")
     common(e)
     e.set_defaults(func=cmd_evaluate)
 
@@ -679,7 +732,8 @@ def _add_plan(sub) -> None:
     pl = sub.add_parser("plan", help="plan frame by frame over a drive log and write the plans to MCAP",
                         description="Run the planner (K candidates, sampler with dynamic guidance, feasibility "
                                     "post-processing, cost-based selection) at every frame of a drive log; writes "
-                                    "/plan/selected, /plan/candidates, /plan/guidance and /viz/plan to OUT.")
+                                    "/plan/selected, /plan/candidates, /plan/guidance, and for Foxglove /viz/plan, /viz/scene, "
+                                    "/viz/map and /tf (well-known schemas) to OUT.")
     src = pl.add_mutually_exclusive_group(required=True)
     src.add_argument("--model", type=Path, help="a trained model directory (e.g. RUN/model)")
     src.add_argument("--artifact", type=Path, help="a deployable artifact directory (sddt export): INT8/FP16, DDIM-15")
@@ -693,6 +747,30 @@ def _add_plan(sub) -> None:
     pl.add_argument("--device", default=None, help="cpu or cuda")
     common(pl)
     pl.set_defaults(func=cmd_plan)
+
+
+def _add_viz(sub) -> None:
+    v = sub.add_parser("viz", help="a rerun recording and BEV renders of the planner on one drive log",
+                       description="Plan a drive log every --every frames with the teacher, the student and/or the deployable "
+                                   "(same noise for each) and write OUT/planner.rrd (map, agents, ego, the K candidates and "
+                                   "the selected plan per model side by side, the focus call's denoising on a diffusion_step "
+                                   "timeline with the guidance weights per step, per-stage latency), OUT/styles.png (the three "
+                                   "styles on the focus frame, Fig. 5), OUT/models.png (the models on the focus frame) and "
+                                   "OUT/viz.json. Open the recording with `rerun OUT/planner.rrd`.")
+    v.add_argument("--log", type=Path, required=True, help="the drive log (.mcap)")
+    v.add_argument("--model", type=Path, default=None, help="the teacher's model directory")
+    v.add_argument("--student", type=Path, default=None, help="the student's model directory")
+    v.add_argument("--artifact", type=Path, default=None, help="the deployable artifact directory (sddt export)")
+    v.add_argument("--out", type=Path, required=True, help="output directory")
+    v.add_argument("--style", default="normal", help="aggressive, normal (default) or conservative")
+    v.add_argument("--every", type=_positive(int), default=10, help="plan every k-th frame (default 10: 1 Hz)")
+    v.add_argument("--frame", type=int, default=None, help="the focus frame (denoising timeline, renders); default the planning call with the highest logged ego speed")
+    _planner_args(v)
+    _deploy_args(v)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--device", default=None, help="cpu or cuda")
+    common(v)
+    v.set_defaults(func=cmd_viz)
 
 
 def _run_args(p, lands: str, presets_help: str, tables: str) -> None:

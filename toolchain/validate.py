@@ -113,13 +113,18 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     ade, fde = ade_fde(dplans, tplans)
     fidelity = {"open_loop": {"scenes": int(len(idx)), "split": "val", "teacher_sampler": f"DDIM-{len(deploy.timesteps)}",
                               "ade_m": _summ(ade), "fde_m": _summ(fde)}}
+    out = Path(out)
+    figures = _open_loop_figures(out, val, idx, tplans, dplans, ade, fde)
+    kept: dict = {}
     if closed_loop:
         from toolchain.evaluation.baselines import SDDPlannerAdapter
         from toolchain.evaluation.evaluate import evaluate
 
         res = evaluate({"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)),
                         "deployable": SDDPlannerAdapter(Planner(deploy, schedule, pcfg))},
-                       data_dir, "test", mode="closed", duration=duration, per_log=per_log, seed=seed, quiet=quiet)
+                       data_dir, "test", mode="closed", duration=duration, per_log=per_log, seed=seed, quiet=quiet,
+                       rollout_sink=lambda name, roll, rows: kept.__setitem__(name, (roll, rows)))
+        figures += _closed_loop_figure(out, kept)
         t, d = res["planners"]["teacher"]["overall"], res["planners"]["deployable"]["overall"]
         keys = ("pdms", "nc", "dac", "ttc", "comfort", "ep", "sm_pdms", "collision_rate", "speed")
         by_style = res["planners"]["deployable"]["by_style"]
@@ -154,13 +159,51 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
                                                          "weights_bytes": manifest["files"]["weights.safetensors"]["bytes"],
                                                          "ddim_steps": len(deploy.timesteps), "timesteps": deploy.timesteps},
               "teacher": str(teacher_path), "profile": profile, "fidelity": fidelity, "latency": latency,
-              "wall_s": round(time.perf_counter() - t0, 1)}
-    out = Path(out)
+              "figures": figures, "wall_s": round(time.perf_counter() - t0, 1)}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "report.json", finite(report))
     with atomic_file(out / "report.md", "w") as f:
         f.write(report_markdown(report) + "\n")
     return report
+
+
+WORST_CASES = 3
+
+
+def _open_loop_figures(out: Path, val, idx, tplans, dplans, ade, fde) -> list[dict]:
+    """The open-loop scenes where the deployable's plan is farthest from the teacher's (ADE): both
+    selected plans and the logged future on the scene as the model saw it."""
+    from toolchain.viz.figures import plans_figure
+    from toolchain.viz.scene import scene_from_sample
+    from toolchain.viz.bev import write_png
+
+    figs = []
+    for rank, j in enumerate(np.argsort(-np.asarray(ade))[:WORST_CASES]):
+        sample = {k: v[0] for k, v in val.gather(idx[j:j + 1]).items()}
+        r = plans_figure(scene_from_sample(sample), {"teacher": tplans[j].numpy(), "deployable": dplans[j].numpy()},
+                         title=f"open loop, worst {rank + 1}: val scene {int(idx[j])} (log {int(sample['log_index'])}, frame {int(sample['frame'])})",
+                         footer=f"deployable vs teacher: ADE {ade[j]:.2f} m, FDE {fde[j]:.2f} m; dots: logged future")
+        path = write_png(out / "figures" / f"open_loop_worst_{rank + 1}.png", r.image)
+        figs.append({"kind": "open_loop_worst", "file": str(path.relative_to(out)), "scene": int(idx[j]),
+                     "ade_m": round(float(ade[j]), 4), "fde_m": round(float(fde[j]), 4)})
+    return figs
+
+
+def _closed_loop_figure(out: Path, kept: dict) -> list[dict]:
+    """The test scenario with the largest PDMS drop (deployable - teacher), both rollouts drawn."""
+    from toolchain.viz.figures import rollout_png
+
+    if "teacher" not in kept or "deployable" not in kept:
+        return []
+    (troll, trows), (droll, drows) = kept["teacher"], kept["deployable"]
+    drops = [d["pdms"] - t["pdms"] for t, d in zip(trows, drows)]
+    k = int(np.argmin(drops))
+    sc = troll[k].scenario
+    path = rollout_png(out / "figures" / "closed_loop_worst.png", {"teacher": troll[k], "deployable": droll[k]},
+                       title=f"closed loop, largest PDMS drop: {sc.name} ({sc.style})",
+                       footer=f"PDMS teacher {100 * trows[k]['pdms']:.1f}, deployable {100 * drows[k]['pdms']:.1f}; dots: logged path")
+    return [{"kind": "closed_loop_worst", "file": str(path.relative_to(out)), "scenario": sc.name,
+             "pdms_teacher": round(100 * float(trows[k]["pdms"]), 2), "pdms_deployable": round(100 * float(drows[k]["pdms"]), 2)}]
 
 
 def report_markdown(r: dict) -> str:
@@ -177,6 +220,13 @@ def report_markdown(r: dict) -> str:
         for who in ("teacher", "deployable", "delta"):
             lines.append(f"| {who} | " + " | ".join("" if v is None else f"{v:.4g}" for v in cl[who].values()) + " |")
         lines += ["", f"Style ordering of mean speed holds: {f['style_ordering_holds']} ({cl['deployable_speed_by_style']})", ""]
+    figs = r.get("figures") or []
+    if figs:
+        lines += ["Worst fidelity cases (magenta: teacher, cyan: deployable):", ""]
+        for fg in figs:
+            what = (f"val scene {fg['scene']}, ADE {fg['ade_m']} m" if fg["kind"] == "open_loop_worst"
+                    else f"{fg['scenario']}, PDMS {fg['pdms_teacher']} -> {fg['pdms_deployable']}")
+            lines += [f"![{what}]({fg['file']})", ""]
     lines += ["Per-stage latency (ms), one scene, K = 16:", "", "| stage | paper Table VI (AGX Orin) | "
               + " | ".join(f"{n} (eager / graphs)" for n in lat["targets"]) + " |", "|---|---:|" + "---:|" * len(lat["targets"])]
     for s in ("input", "encoder", "denoise", "selection"):

@@ -69,9 +69,12 @@ def _by_style(rows):
 
 def evaluate(planners: dict, data_dir, split: str = "test", mode: str = "closed", style: str = "all",
              duration: float = 15.0, reactive: bool = False, seed: int = 0, logs_dir=None, quiet: bool = False,
-             metric_cfg: MetricConfig = MetricConfig(), open_every: int = 10, record_dir=None, per_log: int = 2) -> dict:
+             metric_cfg: MetricConfig = MetricConfig(), open_every: int = 10, record_dir=None, per_log: int = 2,
+             rollout_sink=None) -> dict:
     """Score `planners` ({name: planner}) on the split's scenarios. `record_dir` (closed loop):
-    write every rollout to RECORD_DIR/<planner>/<scenario>.mcap."""
+    write every rollout to RECORD_DIR/<planner>/<scenario>.mcap. `rollout_sink(name, rollouts,
+    rows)` (closed loop): called with each planner's rollouts (their plans kept) and metric rows,
+    for recordings and renders."""
     if mode not in ("closed", "open"):
         raise InputError(None, f"unknown mode {mode!r} (closed or open)")
     if style != "all" and style not in STYLES:
@@ -92,11 +95,12 @@ def evaluate(planners: dict, data_dir, split: str = "test", mode: str = "closed"
         for sc, r in zip(scenarios, idm_roll):
             ref[sc.name] = max(route_progress(sc.expert, sc.route()), route_progress(r.trajectory, sc.route()))
         for name, planner in planners.items():
-            if name == "idm" and record_dir is None:
+            keep = record_dir is not None or rollout_sink is not None
+            if name == "idm" and not keep:
                 roll = idm_roll
             else:
                 roll = run_closed_loop(scenarios, planner, fcfg, reactive=reactive, seed=seed, quiet=quiet,
-                                       label=f"closed-loop {name}", record_plans=record_dir is not None)
+                                       label=f"closed-loop {name}", record_plans=keep)
             rows = []
             for sc, r in zip(scenarios, roll):
                 m = score_trajectory(r.trajectory, sc.log.ego_size, r.agents, sc.log.map.drivable_area, sc.route(),
@@ -109,6 +113,8 @@ def evaluate(planners: dict, data_dir, split: str = "test", mode: str = "closed"
                     write_rollout(Path(record_dir) / safe_name(name) / f"{safe_name(sc.name)}.mcap", r, name, m,
                                   {"reactive": reactive, "seed": seed})
             results["planners"][name] = {"overall": summarise(rows), "by_style": _by_style(rows), "per_scenario": _slim(rows)}
+            if rollout_sink is not None:
+                rollout_sink(name, roll, rows)
     else:
         F = fcfg.future
         idm_plans = {(sc.name, f): tr for sc, f, tr in open_loop_plans(scenarios, idm, fcfg, open_every, seed, True)}

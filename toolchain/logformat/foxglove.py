@@ -110,3 +110,26 @@ def map_scene(t_ns: int, map_msg: dict) -> dict:
     for cw in map_msg.get("crosswalks", []):
         ents.append(_entity(t_ns, f"crosswalk/{cw['id']}", lines=[line_strip(cw["polygon"], (1.0, 1.0, 1.0, 0.6), 0.3, loop=True)]))
     return {"deletions": [], "entities": ents}
+
+
+def map_scene_from_data(t_ns: int, m) -> dict:
+    """`map_scene` of a parsed map (reader.MapData): what a plan file carries so it opens alone."""
+    msg = {"lanes": [{"id": ln.id, "left_boundary": ln.left_boundary, "right_boundary": ln.right_boundary,
+                      "centerline": ln.centerline, "speed_limit": ln.speed_limit,
+                      "traffic_light_controlled": ln.traffic_light_controlled} for ln in m.lanes.values()],
+           "crosswalks": [{"id": i, "polygon": p} for i, p in enumerate(m.crosswalks)]}
+    return map_scene(t_ns, msg)
+
+
+def scene_update_from_log(t_ns: int, log, frame: int) -> dict:
+    """`scene_update` of a parsed drive log's ego and tracked objects at `frame` (reader.DriveLog)."""
+    from toolchain.logformat.topics import OBJECT_CLASSES
+
+    e = log.ego[frame]
+    ego = {"pose": {"x": float(e[0]), "y": float(e[1]), "heading": float(e[2])}, "velocity": {"longitudinal": float(e[3])}}
+    sl = log.objects_at(frame)
+    objs = [{"pose": {"x": float(s[0]), "y": float(s[1]), "heading": float(s[2])},
+             "size": {"length": float(s[5]), "width": float(s[6])}, "class": OBJECT_CLASSES[int(c)],
+             "confidence": round(float(conf), 3), "track_id": int(tid)}
+            for s, c, conf, tid in zip(log.obj_state[sl], log.obj_class[sl], log.obj_conf[sl], log.obj_track[sl])]
+    return scene_update(t_ns, ego, (float(log.ego_size[0]), float(log.ego_size[1])), objs)

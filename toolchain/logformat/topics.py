@@ -55,6 +55,10 @@ PLAN_TOPICS: tuple[Topic, ...] = (
     Topic("/plan/candidates", "sddt.PlanCandidates", True, "per planning call"),
     Topic("/plan/guidance", "sddt.GuidanceTrace", True, "per planning call"),
     Topic("/viz/plan", "foxglove.SceneUpdate", False, "per planning call"),
+    # the scene each plan was made in, so a plan file opens in Foxglove on its own
+    Topic("/viz/scene", "foxglove.SceneUpdate", False, "per planning call"),
+    Topic("/viz/map", "foxglove.SceneUpdate", False, "latched"),
+    Topic("/tf", "foxglove.FrameTransform", False, "per planning call"),
 )
 PLAN_METADATA = "sddt.plan"
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from toolchain.errors import InputError
 
 PRESETS = ("smoke", "default", "paper")
-STAGES = ("data", "teacher", "distill", "quantize", "export", "validate", "gate")
+STAGES = ("data", "teacher", "distill", "quantize", "export", "viz", "validate", "gate")
 
 
 def _items(d: dict | None) -> tuple:
@@ -82,6 +82,20 @@ class ExportStage:
 
 
 @dataclass(frozen=True)
+class VizStage:
+    """`sddt viz` on one test log: the teacher, the student and the deployable side by side (a
+    rerun recording, the three styles' BEV render, the models' BEV render)."""
+    log: str = ""                     # a log file name in the data stage's logs ("" = the first test-split log)
+    style: str = "normal"
+    every: int = 10                   # plan every k-th frame
+    candidates: int = 16
+    seed: int = 0
+    enabled: bool = True
+
+    RUNTIME = ()
+
+
+@dataclass(frozen=True)
 class ValidateStage:
     """`sddt validate`: fidelity against the teacher and per-stage latency."""
     profile: str = "orin-agx-64gb-maxn"
@@ -106,7 +120,7 @@ class GateStage:
 
 
 STAGE_CLASSES = {"data": DataStage, "teacher": TeacherStage, "distill": DistillStage, "quantize": QuantizeStage,
-                 "export": ExportStage, "validate": ValidateStage, "gate": GateStage}
+                 "export": ExportStage, "viz": VizStage, "validate": ValidateStage, "gate": GateStage}
 NESTED = {"teacher": ("model", "train"), "distill": ("student", "train", "distill"), "quantize": ("quantize",)}
 
 
@@ -127,6 +141,7 @@ class PipelineConfig:
     distill: DistillStage = field(default_factory=DistillStage)
     quantize: QuantizeStage = field(default_factory=QuantizeStage)
     export: ExportStage = field(default_factory=ExportStage)
+    viz: VizStage = field(default_factory=VizStage)
     validate: ValidateStage = field(default_factory=ValidateStage)
     gate: GateStage = field(default_factory=GateStage)
     sources: tuple = ()               # where it was read from (preset, files)

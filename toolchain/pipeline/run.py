@@ -10,10 +10,12 @@ Run directory (`--out RUNDIR`, default runs/default):
     RUNDIR/stages/<stage>/      stage.json (the completion record, written last) and out/ (the
                                 artifact): data/out/{logs,dataset}, teacher/out/model,
                                 distill/out/{model,report.json}, quantize/out, export/out (the
-                                deployable), validate/out/{report.json,report.md},
+                                deployable), viz/out/{planner.rrd,styles.png,models.png,viz.json},
+                                validate/out/{report.json,report.md,figures/*.png},
                                 gate/out/{gates.json,gates.md,junit.xml}
     RUNDIR/deployable           a relative link to stages/export/out
-    RUNDIR/reports/             copies of the validate report and the gate outputs
+    RUNDIR/reports/             copies of the validate report (and its figures/), the gate outputs
+                                and the viz renders (viz/)
 
 Caching: a stage's key is the SHA-256 of its name, its code version, its config (the stage's TOML
 table, resolved) and the output digests of the stages it reads. A stage is complete only when its
@@ -49,9 +51,9 @@ from toolchain.errors import InputError
 from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
 
 # bump a stage's version when its code changes what it writes: old cache entries then rerun
-STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "validate": 1, "gate": 1}
+STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "validate": 2, "gate": 1}
 UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "quantize": ("data", "distill"),
-            "export": ("quantize",), "validate": ("data", "teacher", "distill", "export"), "gate": ("validate",)}
+            "export": ("quantize",), "viz": ("data", "teacher", "distill", "export"), "validate": ("data", "teacher", "distill", "export"), "gate": ("validate",)}
 
 
 class InternalStageError(Exception):
@@ -276,6 +278,49 @@ class ExportStage(Stage):
                 "manifest_sha256": m["manifest_sha256"][:16]}
 
 
+class VizStage(Stage):
+    name = "viz"
+
+    def _log(self) -> Path:
+        logs = self.path("data", "logs")
+        if self.cfg.log:
+            p = logs / self.cfg.log
+            if not p.is_file():
+                raise InputError(self.run.where, f"[viz] log {self.cfg.log!r} is not among the data stage's logs ({logs})")
+            return p
+        m = json.loads(self.path("data", "dataset", "manifest.json").read_text())
+        test = [s["file"] for s in m["sources"] if s["split"] == "test"]
+        return logs / (test[0] if test else m["sources"][0]["file"])
+
+    def execute(self, quiet):
+        from quant.artifact import load_artifact
+        from teacher.train import load_model
+        from toolchain.atomic import atomic_dir
+        from toolchain.diffusion.samplers import SamplerSpec
+        from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+        from toolchain.planning.planner import Planner, PlannerConfig
+        from toolchain.viz.run import viz
+
+        c = self.cfg
+        if not c.enabled:
+            self.out.mkdir(parents=True, exist_ok=True)
+            return {"enabled": False}
+        teacher, tmeta = load_model(self.path("teacher", "model"), kinds=("sdd-teacher",))
+        student, _ = load_model(self.path("distill", "model"), kinds=("sdd-student",))
+        deploy, manifest = load_artifact(self.path("export"), int8_kernel="int", fp16="emulate")
+        schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
+        pcfg = PlannerConfig(num_candidates=c.candidates, sampler=SamplerSpec("ddim", len(deploy.timesteps)))
+        planners = {"teacher": Planner(teacher, schedule, pcfg), "student": Planner(student, schedule, pcfg),
+                    "deployable": Planner(deploy, schedule, pcfg)}
+        log = self._log()
+        with atomic_dir(self.out) as tmp:
+            s = viz(log, tmp, planners, tmeta["features"], style=c.style, every=c.every, seed=c.seed, quiet=quiet,
+                    info=f"pipeline run {self.run.root}: teacher, student, deployable (manifest {manifest['manifest_sha256'][:12]})")
+        ade = s["recording"]["ade_to_teacher_m"]
+        return {"log": log.name, "calls": s["recording"]["calls"], "deployable_ade_to_teacher_m": ade.get("deployable"),
+                "styles_mean_speed": {k: v["mean_speed"] for k, v in s["styles"].items()}}
+
+
 class ValidateStage(Stage):
     name = "validate"
 
@@ -328,7 +373,8 @@ class GateStage(Stage):
         return {"passed": obj["passed"], "failed": obj["failed"], "gates": len(obj["gates"])}
 
 
-STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, ValidateStage, GateStage)}
+STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, VizStage, ValidateStage,
+                                   GateStage)}
 
 
 # ---- the runner -----------------------------------------------------------------------------------------
@@ -455,10 +501,15 @@ class Pipeline:
             tmp.symlink_to(Path("stages") / "export" / "out")
             os.replace(tmp, link)
         reports = self.root / "reports"
-        for src in (self.root / "stages" / "validate" / "out" / "report.json", self.root / "stages" / "validate" / "out" / "report.md",
-                    *[self.root / "stages" / "gate" / "out" / n for n in ("gates.json", "gates.md", "junit.xml")]):
+        st = self.root / "stages"
+        copies = [(st / "validate" / "out" / n, n) for n in ("report.json", "report.md")]
+        copies += [(p, f"figures/{p.name}") for p in sorted((st / "validate" / "out" / "figures").glob("*.png"))]
+        copies += [(st / "gate" / "out" / n, n) for n in ("gates.json", "gates.md", "junit.xml")]
+        copies += [(st / "viz" / "out" / n, f"viz/{n}") for n in ("styles.png", "models.png", "viz.json")]
+        for src, name in copies:
             if src.is_file():
-                with atomic_file(reports / src.name, "wb") as f:
+                (reports / name).parent.mkdir(parents=True, exist_ok=True)
+                with atomic_file(reports / name, "wb") as f:
                     f.write(src.read_bytes())
 
     def provenance(self) -> dict:

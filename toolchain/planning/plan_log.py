@@ -2,7 +2,9 @@
 
 Every frame with 2 s of history is a planning call (the ego state, tracks, map and lights of that
 frame, as the dataset cuts them); plans are stored in the map frame with the candidates and the
-guidance trace, plus a Foxglove SceneUpdate of the selected plan and the candidates.
+guidance trace, plus Foxglove well-known messages so the file opens in Foxglove alone: a
+SceneUpdate of the selected plan and the candidates (/viz/plan), of the ego and tracked objects the
+plan was made among (/viz/scene), of the map (/viz/map, once) and the ego frame on /tf.
 """
 
 from __future__ import annotations
@@ -81,6 +83,8 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
             def put(topic, t, msg):
                 w.add_message(chans[topic], log_time=t, publish_time=t, data=json.dumps(msg, separators=(",", ":"), allow_nan=False).encode())
 
+            t_first = int(log.t_ns[frames[0]])
+            put("/viz/map", t_first, foxglove.map_scene_from_data(t_first, log.map))
             with Progress(len(frames), "plan", unit="frame", quiet=quiet) as bar:
                 for start in range(0, len(frames), batch_frames):
                     chunk = frames[start:start + batch_frames]
@@ -98,6 +102,8 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
                         fb = bool(out.fallback[j])
                         n_fallback += fb
                         speeds.append(float(np.linalg.norm(np.diff(np.vstack([[0, 0], plan[:, :2]]), axis=0), axis=1).mean() / 0.1))
+                        put("/tf", t, foxglove.frame_transform(t, float(origin[0]), float(origin[1]), heading))
+                        put("/viz/scene", t, foxglove.scene_update_from_log(t, log, fr))
                         put("/plan/selected", t, {"timestamp_ns": t, "frame_id": "map", "style": style, "sampler": spec.kind,
                                                   "steps": len(planner.make_sampler().timesteps), "fallback": fb, "dt": 0.1, "poses": poses})
                         cands = []
