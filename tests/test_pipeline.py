@@ -43,6 +43,20 @@ def test_config_files_are_checked(tmp_path):
         assert str(p) in e.value.line()
     with pytest.raises(InputError, match="unknown pipeline preset"):
         load_pipeline_config("huge")
+    # problems found when a stage resolves its config also name the file
+    from toolchain.pipeline.run import Pipeline
+
+    digests = {n: "0" * 64 for n in STAGES}
+    for stage, text, msg in (("teacher", "[teacher.model]\nbogus = 1\n", "unknown keys"), ("teacher", "[teacher.train]\nbogus = 1\n", "unknown keys"),
+                             ("viz", '[viz]\nstyle = "sporty"\n', "unknown style")):
+        p.write_text('preset = "smoke"\n' + text)
+        with pytest.raises(InputError, match=msg) as e:
+            Pipeline(load_pipeline_config(None, p), tmp_path / "r", where=str(p)).key(stage, digests)
+        assert str(p) in e.value.line()
+    # --only on a run directory without the upstream stages refuses before writing anything there
+    with pytest.raises(InputError, match="not complete"):
+        Pipeline(load_pipeline_config("smoke"), tmp_path / "empty").run(only="gate", quiet=True)
+    assert not (tmp_path / "empty").exists()
 
 
 TEST_CONFIG = """preset = "smoke"

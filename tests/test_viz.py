@@ -97,6 +97,10 @@ def test_viz_writes_a_recording_rerun_reads_and_renders(smoke_run, one_log, tmp_
     rec = s["recording"]
     calls = len(rec["planning_frames"])
     assert rec["calls"] == calls and calls >= 3 and rec["focus"] in rec["planning_frames"]
+    rerun_cli = Path(sys.executable).parent / "rerun"
+    if rerun_cli.exists():                                            # the viewer's own loader accepts the file
+        v = subprocess.run([str(rerun_cli), "rrd", "verify", str(out / "planner.rrd")], capture_output=True, text=True, timeout=120)
+        assert v.returncode == 0, v.stderr
     rows, timelines, blueprints = read_rrd(out / "planner.rrd")
     assert blueprints == 1                                            # the default blueprint travels with it
     for e in ("world/map/boundaries", "world/map/centerlines", "world/expert", "info"):

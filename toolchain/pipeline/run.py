@@ -281,6 +281,16 @@ class ExportStage(Stage):
 class VizStage(Stage):
     name = "viz"
 
+    def resolved(self):
+        from toolchain.logformat.topics import STYLES
+
+        c = self.cfg
+        if c.style not in STYLES:
+            raise InputError(None, f"[viz] unknown style {c.style!r} (choose from {', '.join(STYLES)})")
+        if c.every < 1 or c.candidates < 1:
+            raise InputError(None, "[viz] every and candidates must be >= 1")
+        return key_dict(c)
+
     def _log(self) -> Path:
         logs = self.path("data", "logs")
         if self.cfg.log:
@@ -393,7 +403,13 @@ class Pipeline:
 
     def key(self, name: str, digests: dict) -> str:
         st = self.stages[name]
-        body = {"stage": name, "version": STAGE_VERSION[name], "toolchain": __version__, "config": st.resolved(),
+        try:
+            resolved = st.resolved()
+        except InputError as e:      # a config problem: name the config file it came from
+            if e.path is None or e.path.startswith("["):
+                raise InputError(self.where, f"{e.path + ' ' if e.path else ''}{e.message}") from None
+            raise
+        body = {"stage": name, "version": STAGE_VERSION[name], "toolchain": __version__, "config": resolved,
                 "inputs": {u: digests[u] for u in UPSTREAM[name]}}
         return hashlib.sha256(_canon(body).encode()).hexdigest()
 
@@ -414,6 +430,10 @@ class Pipeline:
         for s in (only, start):
             if s is not None and s not in STAGES:
                 raise InputError(None, f"unknown stage {s!r} (the stages are {', '.join(STAGES)})")
+        if only is not None:         # refuse before anything is written into the run directory
+            for u in STAGES[:STAGES.index(only)]:
+                if not (self.stages[u].dir / "stage.json").is_file():
+                    raise InputError(self.root, f"--only {only}: the upstream stage {u} is not complete (run the pipeline first)")
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / "logs").mkdir(exist_ok=True)
         t_all = time.perf_counter()
