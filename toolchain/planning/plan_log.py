@@ -41,6 +41,12 @@ def _collate(samples: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
 
 
+def plannable_frames(log, fcfg: FeatureConfig) -> list[int]:
+    """Frames with the history a plan needs: tracks and lights present, no gap in the last H frames."""
+    return [f for f in range(fcfg.history, log.num_frames) if log.objects_present[f] and log.lights_present[f]
+            and not log.frame_gap_before[f - fcfg.history + 1:f + 1].any()]
+
+
 def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: str | Path, style: str,
              batch_frames: int = 8, seed: int = 0, every: int = 1, quiet: bool = False, model_info: dict | None = None) -> dict:
     if style not in STYLES:
@@ -51,8 +57,7 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
     except TypeError as e:
         raise InputError(None, f"the model's feature configuration is invalid ({e})") from None
     ex = SampleExtractor(log, fcfg, 0)
-    frames = [f for f in range(fcfg.history, log.num_frames, every) if log.objects_present[f] and log.lights_present[f]
-              and not log.frame_gap_before[f - fcfg.history + 1:f + 1].any()]
+    frames = [f for f in plannable_frames(log, fcfg) if (f - fcfg.history) % every == 0]
     if not frames:
         raise InputError(log_path, f"no frame has the {fcfg.history / 10:g} s of history a plan needs")
     out_path = Path(out_path)

@@ -19,15 +19,11 @@ from toolchain.dataset.features import FeatureConfig, SampleExtractor
 from toolchain.errors import InputError
 from toolchain.logformat.reader import read_log
 from toolchain.logformat.topics import STYLES
+from toolchain.planning.plan_log import plannable_frames
 from toolchain.viz.bev import write_png
 from toolchain.viz.figures import models_figure, styles_figure
 from toolchain.viz.recording import record_planning
 from toolchain.viz.scene import scene_from_log
-
-
-def plannable_frames(log, fcfg: FeatureConfig) -> list[int]:
-    return [f for f in range(fcfg.history, log.num_frames) if log.objects_present[f] and log.lights_present[f]
-            and not log.frame_gap_before[f - fcfg.history + 1:f + 1].any()]
 
 
 def viz(log_path: Path, out: Path, planners: dict, features: dict, style: str = "normal", every: int = 10,
