@@ -23,10 +23,11 @@ DATASET = $(RUN)/stages/data/out/dataset
 
 # The main job on the built-in default data: `sddt pipeline` regenerates the embedded default drive
 # logs from their seed and builds the dataset, trains the teacher, distils the student, quantizes it
-# (INT8 / FP16, calibrated on the DDIM-15 loop), exports the deployable, validates it against the
-# teacher (fidelity, per-stage latency on this host and predicted on Jetson Orin) and runs the release
+# (INT8 / FP16, calibrated on the DDIM-15 loop), exports the deployable, records teacher, student and
+# deployable on a test log (rerun .rrd, BEV PNGs), validates it against the teacher (fidelity with
+# worst-case renders, per-stage latency on this host and predicted on Jetson Orin) and runs the release
 # gates; every stage is cached in $(RUN) and a killed run resumes. Then the deployable plans over
-# one held-out log.
+# one held-out log (an MCAP that opens in Foxglove).
 run: $(STAMP)
 	$(BIN)/sddt pipeline --out $(RUN)
 	$(BIN)/sddt plan --artifact $(RUN)/deployable --log $$($(BIN)/python -c "import json; d = '$(RUN)/stages/data/out'; m = json.load(open(d + '/dataset/manifest.json')); print(d + '/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap --quiet
