@@ -87,7 +87,7 @@ def rollout_figure(rollouts: dict, scene: BevScene, origin: np.ndarray, heading:
         layers.append(Layer(MODEL_LABELS.get(name, name), color_for(name, i), plan=path, thickness=max(2, 4 - i), boxes=boxes))
     ag = next(iter(rollouts.values())).agents
     trails = [to_ego(ag.xy[a, ag.present[a]], origin, heading) for a in range(ag.xy.shape[0]) if ag.present[a].sum() >= 2]
-    sc = dataclasses.replace(scene, trails=trails, expert=scene.expert)
+    sc = dataclasses.replace(scene, trails=trails)
     return render_bev(sc, layers, title=title, footer=footer)
 
 
