@@ -277,13 +277,10 @@ def write_host_profile(path, m: dict) -> None:
         f.write(host_profile_toml(m))
 
 
-def measure_stages(planner, batch, runs: int = 30, warmup: int = 3, seed: int = 0) -> dict:
-    """Wall time per stage of real planning calls: p50 / p90 / p99 in ms (CUDA synchronised)."""
+def stage_timer(cuda: bool, times: dict, cpu_times: dict | None = None):
+    """A `stage(name)` context manager for Planner.plan that appends each stage's wall seconds to
+    times[name] (and thread CPU seconds to cpu_times[name]); CUDA is synchronised around a stage."""
     import contextlib
-
-    cuda = batch["ego_hist"].is_cuda
-    times: dict[str, list[float]] = {}
-    cpu_times: dict[str, list[float]] = {}
 
     @contextlib.contextmanager
     def stage(name):
@@ -294,7 +291,20 @@ def measure_stages(planner, batch, runs: int = 30, warmup: int = 3, seed: int = 
         if cuda:
             torch.cuda.synchronize()
         times.setdefault(name, []).append(time.perf_counter() - t0)
-        cpu_times.setdefault(name, []).append(time.thread_time() - c0)
+        if cpu_times is not None:
+            cpu_times.setdefault(name, []).append(time.thread_time() - c0)
+
+    return stage
+
+
+def measure_stages(planner, batch, runs: int = 30, warmup: int = 3, seed: int = 0) -> dict:
+    """Wall time per stage of real planning calls: p50 / p90 / p99 in ms (CUDA synchronised)."""
+    import contextlib
+
+    cuda = batch["ego_hist"].is_cuda
+    times: dict[str, list[float]] = {}
+    cpu_times: dict[str, list[float]] = {}
+    stage = stage_timer(cuda, times, cpu_times)
 
     ctx = contextlib.nullcontext() if cuda else host_threads()
     with ctx:

@@ -32,6 +32,11 @@ MODEL_COLORS = {"teacher": (230, 60, 230), "student": (0, 150, 255), "deployable
 TEXT = (235, 235, 235)
 
 
+def rgb(bgr) -> tuple[int, int, int]:
+    """The same colour for rerun, which takes RGB."""
+    return tuple(bgr[::-1])
+
+
 @dataclass
 class Layer:
     label: str

@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -38,15 +37,21 @@ import torch
 from toolchain.atomic import current_umask
 from toolchain.dataset.features import from_ego
 from toolchain.evaluation.record import safe_name
+from toolchain.latency.host import stage_timer
 from toolchain.logformat.topics import OBJECT_CLASSES, STYLES
 from toolchain.planning.planner import STAGES
 from toolchain.progress import Progress
+from toolchain.viz.bev import AGENT_COLORS, EGO, EXPERT, rgb
+from toolchain.viz.figures import color_for
 
-RGB = {  # rerun takes RGB(A)
-    "teacher": (230, 60, 230), "student": (255, 150, 0), "deployable": (40, 220, 230),
-    "ego": (40, 190, 70), "expert": (170, 170, 170),
-}
-CLASS_RGB = {"vehicle": (40, 110, 200), "pedestrian": (210, 110, 40), "cyclist": (150, 70, 170), "static_obstacle": (125, 125, 125)}
+EGO_RGB, EXPERT_RGB = rgb(EGO), rgb(EXPERT)
+CLASS_RGB = {c: rgb(AGENT_COLORS[i]) for i, c in enumerate(OBJECT_CLASSES)}     # the BEV renders' colours
+
+
+def model_rgb(name: str, i: int = 0) -> tuple[int, int, int]:
+    return rgb(color_for(name, i))
+
+
 Z_BOX = 0.8
 
 
@@ -93,7 +98,7 @@ def log_map(rec, m, base: str = "world/map", expert: np.ndarray | None = None) -
         rec.log(f"{base}/crosswalks", rr.LineStrips3D([_xyz(np.vstack([p, p[:1]])) for p in m.crosswalks],
                                                         colors=(240, 240, 240), radii=0.1), static=True)
     if expert is not None and len(expert) >= 2:
-        rec.log("world/expert", rr.LineStrips3D([_xyz(expert, 0.02)], colors=RGB["expert"], radii=0.05), static=True)
+        rec.log("world/expert", rr.LineStrips3D([_xyz(expert, 0.02)], colors=EXPERT_RGB, radii=0.05), static=True)
 
 
 def boxes(xyh: np.ndarray, lw: np.ndarray, colors, labels=None) -> rr.Boxes3D:
@@ -106,20 +111,11 @@ def boxes(xyh: np.ndarray, lw: np.ndarray, colors, labels=None) -> rr.Boxes3D:
 
 def log_frame(rec, log, fr: int) -> None:
     e = log.ego[fr]
-    rec.log("world/ego", boxes(e[None, :3], np.array([log.ego_size]), RGB["ego"], ["ego"]))
+    rec.log("world/ego", boxes(e[None, :3], np.array([log.ego_size]), EGO_RGB, ["ego"]))
     sl = log.objects_at(fr)
     st = log.obj_state[sl]
     cls = [OBJECT_CLASSES[int(k)] for k in log.obj_class[sl]]
     rec.log("world/agents", boxes(st[:, :3], st[:, 5:7], [CLASS_RGB[c] for c in cls], cls))
-
-
-@contextlib.contextmanager
-def _timer(acc: dict, name: str):
-    t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        acc[name] = acc.get(name, 0.0) + (time.perf_counter() - t0) * 1e3
 
 
 def _dim(rgb, f):
@@ -173,22 +169,24 @@ def record_planning(path: str | Path, log, features, planners: dict, style: str,
                 origin, heading = log.ego[fr, :2], float(log.ego[fr, 2])
                 rec.set_time("sim_time", duration=sim(fr))
                 plans = {}
-                for n, planner in planners.items():
+                for mi, (n, planner) in enumerate(planners.items()):
                     dev = next(iter(planner.model.parameters())).device
                     b = {k: v.to(dev) for k, v in batch.items()}
-                    acc: dict = {}
-                    stage = lambda s, acc=acc: _timer(acc, s)   # noqa: E731
-                    out = planner.plan(b, style=style_t.to(dev), seed=seed + fr, record_trace=fr == focus, stage=stage)
+                    secs: dict = {}
+                    out = planner.plan(b, style=style_t.to(dev), seed=seed + fr, record_trace=fr == focus,
+                                       stage=stage_timer(dev.type == "cuda", secs))
+                    acc = {s: sum(v) * 1e3 for s, v in secs.items()}
+                    color = model_rgb(n, mi)
                     plan = out.plan[0].detach().cpu().double().numpy()
                     cands = out.candidates[0].detach().cpu().double().numpy()
                     valid = out.valid[0].cpu().numpy()
                     pw = from_ego(plan[:, :2], origin, heading)
                     plans[n] = pw
-                    rec.log(f"world/{n}/plan", rr.LineStrips3D([_xyz(np.vstack([origin, pw]), 0.15)], colors=RGB.get(n, (220, 220, 220)),
+                    rec.log(f"world/{n}/plan", rr.LineStrips3D([_xyz(np.vstack([origin, pw]), 0.15)], colors=color,
                                                                radii=0.18, labels=[n]))
                     rec.log(f"world/{n}/candidates", rr.LineStrips3D(
                         [_xyz(from_ego(c[:, :2], origin, heading), 0.1) for c in cands],
-                        colors=[_dim(RGB.get(n, (220, 220, 220)), 0.7 if ok else 0.3) for ok in valid], radii=0.05))
+                        colors=[_dim(color, 0.7 if ok else 0.3) for ok in valid], radii=0.05))
                     for s in STAGES:
                         rec.log(f"latency/{n}/{s}", rr.Scalars([acc.get(s, 0.0)]))
                         lat[n][s].append(acc.get(s, 0.0))
@@ -200,7 +198,7 @@ def record_planning(path: str | Path, log, features, planners: dict, style: str,
                         rec.log(f"fidelity/{n}/ade_to_teacher", rr.Scalars([d]))
                         ade[n].append(d)
                     if fr == focus:
-                        _log_denoising(rec, log, fr, n, out, origin, heading, counts, snapshot=n == names[0])
+                        _log_denoising(rec, log, fr, n, color, out, origin, heading, counts, snapshot=n == names[0])
                         rec.set_time("sim_time", duration=sim(fr))
                     counts["calls"] += 1
                     bar.update(1)
@@ -220,7 +218,7 @@ def record_planning(path: str | Path, log, features, planners: dict, style: str,
             "latency_ms_median": summary, "ade_to_teacher_m": {n: round(float(np.mean(v)), 4) for n, v in ade.items() if v}}
 
 
-def _log_denoising(rec, log, fr, n, out, origin, heading, counts, snapshot: bool) -> None:
+def _log_denoising(rec, log, fr, n, color, out, origin, heading, counts, snapshot: bool) -> None:
     rec.reset_time()
     for i, (x0, g) in enumerate(zip(out.trace, out.guidance_log)):
         rec.set_time("diffusion_step", sequence=i)
@@ -228,7 +226,7 @@ def _log_denoising(rec, log, fr, n, out, origin, heading, counts, snapshot: bool
             log_frame(rec, log, fr)
         pts = x0[0].detach().cpu().double().numpy()
         rec.log(f"world/{n}/denoising", rr.LineStrips3D([_xyz(from_ego(p, origin, heading), 0.12) for p in pts],
-                                                        colors=RGB.get(n, (220, 220, 220)), radii=0.07))
+                                                        colors=color, radii=0.07))
         for key in ("w_collision", "w_speed"):
             rec.log(f"guidance/{n}/{key}", rr.Scalars([float(g[key][0])]))
         counts["denoising_steps"] += 1
@@ -240,6 +238,7 @@ def record_rollouts(path: str | Path, results: list[tuple[str, object]], recordi
     the ego box and its plan at every step, the agents, and the map of the scenario's log."""
     rows = 0
     with rrd_file(path, "sddt", recording_id, None) as rec:
+        order = list(dict.fromkeys(name for name, _ in results))
         for name, r in results:
             sc = r.scenario
             base = f"rollout/{safe_name(name)}/{safe_name(sc.name)}"
@@ -249,7 +248,7 @@ def record_rollouts(path: str | Path, results: list[tuple[str, object]], recordi
             for k in range(len(r.ego)):
                 rec.set_time("sim_time", duration=k * 0.1)
                 e = r.ego[k]
-                rec.log(f"{base}/ego", boxes(e[None, :3], np.array([sc.log.ego_size]), RGB["ego"]))
+                rec.log(f"{base}/ego", boxes(e[None, :3], np.array([sc.log.ego_size]), EGO_RGB))
                 m = ag.present[:, k]
                 if m.any():
                     xyh = np.column_stack([ag.xy[m, k], ag.heading[m, k]])
@@ -258,9 +257,9 @@ def record_rollouts(path: str | Path, results: list[tuple[str, object]], recordi
                 else:
                     rec.log(f"{base}/agents", rr.Clear(recursive=False))
                 if k < len(r.plans):
-                    rec.log(f"{base}/plan", rr.LineStrips3D([_xyz(r.plans[k][:, :2], 0.15)], colors=RGB.get(name.split()[0], (230, 60, 130)),
+                    rec.log(f"{base}/plan", rr.LineStrips3D([_xyz(r.plans[k][:, :2], 0.15)], colors=model_rgb(name, order.index(name)),
                                                             radii=0.15))
                 rows += 1
             rec.reset_time()
-            rec.log(f"{base}/driven", rr.LineStrips3D([_xyz(r.ego[:, :2], 0.05)], colors=RGB["ego"], radii=0.08), static=True)
+            rec.log(f"{base}/driven", rr.LineStrips3D([_xyz(r.ego[:, :2], 0.05)], colors=EGO_RGB, radii=0.08), static=True)
     return {"rrd": str(path), "rollouts": len(results), "steps": rows}
