@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet "$(TORCH)"
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
-	$(BIN)/python -c "import torch, numpy, mcap, cv2, rerun; print('environment ready: torch', torch.__version__)"
+	$(BIN)/python -c "import torch, numpy, mcap, cv2, rerun, safetensors; print('environment ready: torch', torch.__version__)"
 	touch $(STAMP)
 
 RUN    ?= runs/default
@@ -33,6 +33,7 @@ run: $(STAMP)
 	$(BIN)/sddt plan --artifact $(RUN)/deployable --log $$($(BIN)/python -c "import json; d = '$(RUN)/stages/data/out'; m = json.load(open(d + '/dataset/manifest.json')); print(d + '/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap --quiet
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

@@ -26,8 +26,6 @@ MACHINE = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_co
 
 
 def bench_train(data: str, steps: int) -> None:
-    from dataclasses import replace
-
     from teacher.model import SDDPlanner
     from teacher.train import batch_indices, diffusion_loss, load_preset, model_config_for, step_noise
     from toolchain.dataset.loader import DriveDataset, read_manifest, read_normalization

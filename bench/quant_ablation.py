@@ -4,13 +4,15 @@ relative error of eps against the FP32 student at four DDIM steps and the select
 val scenes under the same noise.
 
     python bench/quant_ablation.py "smooth_alpha=0.0" "smooth_alpha=0.5" "smooth_alpha=0.5,combine='per-step'"
+
+Each variant is the body of a TOML inline table of QuantConfig keys (parsed as data, never evaluated).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+import tomllib
 
 import numpy as np
 import torch
@@ -25,9 +27,18 @@ from toolchain.diffusion.samplers import ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule
 
 
+def parse_variant(text: str, base: dict | None = None) -> QuantConfig:
+    """'smooth_alpha=0.5,combine="per-step"' -> the QuantConfig with those keys over `base`."""
+    try:
+        overrides = tomllib.loads(f"v = {{{text}}}")["v"]
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"variant {text!r} is not a list of key=value TOML pairs ({e})") from None
+    return QuantConfig.from_dict({**(base or {}), **overrides})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("variants", nargs="+", help="QuantConfig overrides as Python keyword arguments")
+    ap.add_argument("variants", nargs="+", help="QuantConfig overrides, TOML key=value pairs separated by commas")
     ap.add_argument("--student", default="runs/default/student/model")
     ap.add_argument("--data", default="data/default/dataset")
     ap.add_argument("--calib-scenes", type=int, default=64)
@@ -39,11 +50,14 @@ def main() -> None:
     train, val = DriveDataset(a.data, "train"), DriveDataset(a.data, "val")
     sched, ts = NoiseSchedule(), ddim_timesteps(1000, 15)
     policy = default_policy(st)
-    base = QuantConfig(calib_scenes=a.calib_scenes, report_scenes=a.scenes)
+    base = {"calib_scenes": a.calib_scenes, "report_scenes": a.scenes}
+    try:
+        cfgs = [parse_variant(v, base) for v in a.variants]
+    except ValueError as e:
+        ap.error(str(e))
     b = val.gather(np.arange(8))
     x = torch.randn(8 * 16, st.cfg.future, 2, generator=torch.Generator().manual_seed(0))
-    for v in a.variants:
-        cfg = replace(base, **eval(f"dict({v})"))  # noqa: S307 (a benchmark's own command line)
+    for v, cfg in zip(a.variants, cfgs):
         q, _ = calibrate(st, norm, policy, sched, train, cfg, ts, quiet=True)
         dm = DeployModel.from_packed(st.cfg, norm, pack(st, policy, q), policy, ts)
         c1, c2 = st.repeat_cond(st.encode(b), 16), dm.repeat_cond(dm.encode(b), 16)

@@ -8,7 +8,7 @@ QUANT_DIR (sddt quantize)           the calibrated model and its report
     report.json, report.md          every layer: precision, observer, ranges, sensitivity; fidelity
 ARTIFACT (sddt export)              what a car loads
     manifest.json                   schema version, SHA-256 and size of every file, the source
-                                    checkpoints' and dataset's hashes, the configs, the precision
+                                    weights' and dataset's content hashes, the configs, the precision
                                     map, the calibration summary, the DDIM timesteps, the
                                     normalisation statistics, torch / toolchain versions, git commit,
                                     the programs' signatures; and its own digest (`manifest_sha256`,
@@ -18,7 +18,14 @@ ARTIFACT (sddt export)              what a car loads
     encoder.pt2                     torch.export program: batch tensors -> z_style and friends
     denoiser_step.pt2               torch.export program: one denoiser step for K candidates of one
                                     scene (INT8 as explicit quantize / dequantize, FP16 as casts)
-    quantize_report.json            the quantization report
+    quantize_report.json            the quantization report (without wall times or paths)
+    run.json                        NOT hashed: created time, source paths (the dataset's, absolute and
+                                    relative to the artifact), timings. The manifest's digest is a
+                                    function of the pipeline's inputs alone (sources are identified by
+                                    content hashes), so a rebuilt release compares equal by digest.
+An artifact is exactly these files: anything else in its directory is refused. The manifest's
+planner section (sampler, steps, timesteps, candidates K, guidance, selection) is the one source of
+how the deployable plans; the DDIM timesteps are the student's `deploy.timesteps`.
 The deployable's own loader reads the safetensors and the manifest; the .pt2 programs are for a
 TensorRT-class runtime on the target (they are hashed like every file, and checked at export).
 """
@@ -28,8 +35,8 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
-import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,12 +48,14 @@ from quant.deploy import DeployModel, pack
 from quant.modules import Int8Linear
 from quant.policy import PrecisionPolicy, default_policy
 from teacher.config import ModelConfig
-from toolchain import __version__, safetensors_io
+from toolchain import __version__, safetensors_io, strict_json
 from toolchain.atomic import atomic_dir, atomic_file, sha256_file, write_json
 from toolchain.dataset.loader import DriveDataset, read_normalization
 from toolchain.diffusion.samplers import ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
 from toolchain.errors import InputError
+from toolchain.gitrev import git_commit
+from toolchain.provenance import checkpoint_dataset, dataset_digest, locate_dataset, relative_to_dir
 
 QUANT_VERSION = "1"
 ARTIFACT_VERSION = "1"
@@ -54,25 +63,42 @@ ENCODER_INPUTS = ("style", "ego_hist", "ego_hist_mask", "agents", "agents_mask",
                   "lanes_valid", "lanes_attr", "lights", "lights_valid", "speed_limit", "route_path")
 COND_KEYS = ("z", "z_valid", "z_pool", "style_emb", "route_emb")
 ARTIFACT_FILES = ("weights.safetensors", "encoder.pt2", "denoiser_step.pt2", "quantize_report.json")
+RUN_RECORD = "run.json"       # unhashed: created time, source paths, timings (the digest is a function of the inputs)
+RUN_ONLY_REPORT_KEYS = ("wall_s", "student")   # quantize report keys that go to the run record, not the artifact
 
 
 # ---- provenance ---------------------------------------------------------------------------------
-def git_commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-        if head.returncode != 0:
-            return "unknown"
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return head.stdout.strip() + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def _checkpoint_hashes(path: Path, meta: dict) -> dict:
-    return {"path": str(path), "checkpoint_json_sha256": sha256_file(path / "checkpoint.json"),
-            "model_safetensors_sha256": meta["files"]["model"]["sha256"], "kind": meta.get("kind")}
+    """What identifies a source checkpoint independently of where and when it was written: its
+    weights' hash (checkpoint.json holds paths and wall times; its hash goes to the run record)."""
+    return {"model_safetensors_sha256": meta["files"]["model"]["sha256"], "kind": meta.get("kind")}
+
+
+def deploy_timesteps(smeta: dict, T: int, cfg: QuantConfig, where) -> tuple[list[int], QuantConfig]:
+    """The DDIM timesteps the student is deployed with: its checkpoint's `deploy.timesteps` (what it
+    was distilled for), else (a teacher) the config's steps / spacing, default DDIM-15 trailing.
+    A config that names steps or a spacing giving another list is refused. Returns the list and
+    the config with steps / spacing filled in as deployed."""
+    dep = smeta.get("deploy")
+    try:
+        if isinstance(dep, dict) and dep.get("timesteps") is not None:
+            ts = dep["timesteps"]
+            if (not isinstance(ts, list) or not ts or not all(isinstance(t, int) and not isinstance(t, bool) and 0 <= t < T for t in ts)
+                    or any(a <= b for a, b in zip(ts, ts[1:]))):
+                raise InputError(where, f"deploy.timesteps must be a decreasing list of integers in [0, {T}), got {ts!r}")
+            spacing = dep.get("spacing") or "trailing"
+            if cfg.steps is not None or cfg.spacing is not None:
+                asked = ddim_timesteps(T, cfg.steps or len(ts), cfg.spacing or spacing)
+                if asked != ts:
+                    raise InputError(where, f"the student was distilled for DDIM-{len(ts)} timesteps {ts}, but the quantize config "
+                                            f"asks for DDIM-{len(asked)} ({cfg.spacing or spacing}) {asked}; drop steps/spacing "
+                                            "from the config or distil the student for them")
+        else:
+            spacing = cfg.spacing or "trailing"
+            ts = ddim_timesteps(T, cfg.steps or 15, spacing)
+    except ValueError as e:
+        raise InputError(where, str(e)) from None
+    return [int(t) for t in ts], replace(cfg, steps=len(ts), spacing=spacing)
 
 
 def _tensors_np(packed: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -108,13 +134,15 @@ def _weights_bytes(packed: dict[str, torch.Tensor]) -> int:
 
 
 # ---- sddt quantize --------------------------------------------------------------------------------
-def quantize(student_path: str | Path, data_dir: str | Path, out_dir: str | Path, cfg: QuantConfig, quiet: bool = False) -> dict:
-    from teacher.train import _sha_manifest, load_model
-    from toolchain.checkpoint import read_meta, resolve
+def quantize(student_path: str | Path, data_dir: str | Path | None, out_dir: str | Path, cfg: QuantConfig, quiet: bool = False) -> dict:
+    """data_dir None: the dataset the student's checkpoint records (verified by its content hash)."""
+    from teacher.train import load_model
+    from toolchain.checkpoint import resolve
 
     t0 = time.perf_counter()
     student_path = resolve(student_path)
     student, smeta = load_model(student_path, kinds=("sdd-student", "sdd-teacher"))
+    data_dir = checkpoint_dataset(data_dir, student_path, smeta)
     norm = read_normalization(data_dir)
     if norm != smeta["normalization"]:
         raise InputError(data_dir, "normalisation statistics differ from the student's: not the dataset it was trained on")
@@ -124,7 +152,7 @@ def quantize(student_path: str | Path, data_dir: str | Path, out_dir: str | Path
         raise InputError(data_dir, "calibration needs non-empty train and val splits")
     schedule_cfg = ScheduleConfig(**smeta["schedule"])
     schedule = NoiseSchedule(schedule_cfg)
-    timesteps = ddim_timesteps(schedule.T, cfg.steps, cfg.spacing)
+    timesteps, cfg = deploy_timesteps(smeta, schedule.T, cfg, student_path / "checkpoint.json")
     policy = default_policy(student)
     qparams, calib = calibrate(student, norm, policy, schedule, train, cfg, timesteps, quiet)
     sens = None
@@ -144,12 +172,14 @@ def quantize(student_path: str | Path, data_dir: str | Path, out_dir: str | Path
                  "ratio": round(fp32_bytes / _weights_bytes(packed), 2)},
         "execution": execution_note(), "config": cfg.to_dict(), "wall_s": None,
     }
-    sources = {"student": _checkpoint_hashes(student_path, read_meta(student_path)),
-               "dataset": {"path": str(Path(data_dir)), "manifest_sha256": _sha_manifest(data_dir)}}
+    sources = {"student": _checkpoint_hashes(student_path, smeta), "dataset": {"content_sha256": dataset_digest(data_dir)}}
+    run = {"created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+           "student": {"path": str(student_path.resolve()), "checkpoint_json_sha256": sha256_file(student_path / "checkpoint.json")},
+           "dataset": {"path": str(Path(data_dir).resolve()), "manifest_sha256": sha256_file(Path(data_dir) / "manifest.json")}}
     out_dir = Path(out_dir)
     with atomic_dir(out_dir) as tmp:
         safetensors_io.save(tmp / "quantized.safetensors", _tensors_np(packed), {"format": "sddt-quantized"})
-        report["wall_s"] = round(time.perf_counter() - t0, 1)
+        report["wall_s"] = run["wall_s"] = round(time.perf_counter() - t0, 1)
         write_json(tmp / "report.json", report)
         with atomic_file(tmp / "report.md", "w") as f:
             f.write(report_markdown(report) + "\n")
@@ -157,7 +187,7 @@ def quantize(student_path: str | Path, data_dir: str | Path, out_dir: str | Path
                 "schedule": schedule_cfg.to_dict(), "features": smeta["features"], "normalization": norm,
                 "policy": policy.to_dict(), "timesteps": timesteps, "calibration": _calib_summary(calib),
                 "quant_config": cfg.to_dict(), "sources": sources, "toolchain_version": __version__,
-                "torch_version": torch.__version__, "git_commit": git_commit(),
+                "torch_version": torch.__version__, "git_commit": git_commit(), "run": run,
                 "files": {n: sha256_file(tmp / n) for n in ("quantized.safetensors", "report.json", "report.md")}}
         write_json(tmp / "quant.json", meta)
     return {"out": str(out_dir), "report": str(out_dir / "report.json"), "precision_counts": counts,
@@ -213,10 +243,7 @@ def load_quantized(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
     qj = path / "quant.json"
     if not qj.is_file():
         raise InputError(path, "not a quantized model (no quant.json); pass the directory `sddt quantize` wrote")
-    try:
-        meta = json.loads(qj.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(qj, f"is not valid JSON ({e})") from None
+    meta = strict_json.load_file(qj)
     if not isinstance(meta, dict) or meta.get("kind") != "sdd-quantized" or meta.get("quant_version") != QUANT_VERSION:
         raise InputError(qj, "not a quantized model of a known version")
     for name, sha in meta.get("files", {}).items():
@@ -318,16 +345,22 @@ def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> d
         safetensors_io.save(tmp / "weights.safetensors", _tensors_np(packed), {"format": "sddt-deployable"})
         torch.export.save(enc_ep, str(tmp / "encoder.pt2"))
         torch.export.save(step_ep, str(tmp / "denoiser_step.pt2"))
-        with atomic_file(tmp / "quantize_report.json", "wb") as f:
-            f.write((quantized / "report.json").read_bytes())
+        qreport = strict_json.load_file(quantized / "report.json")
+        if not isinstance(qreport, dict):
+            raise InputError(quantized / "report.json", "is not a quantization report")
+        write_json(tmp / "quantize_report.json", {k: v for k, v in qreport.items() if k not in RUN_ONLY_REPORT_KEYS})
         files = {n: {"sha256": sha256_file(tmp / n), "bytes": (tmp / n).stat().st_size} for n in ARTIFACT_FILES}
+        qsrc = qmeta.get("sources", {})
+        sources = {"student": {k: v for k, v in qsrc.get("student", {}).items() if k in ("kind", "model_safetensors_sha256")},
+                   "dataset": {k: v for k, v in qsrc.get("dataset", {}).items() if k == "content_sha256"},
+                   "quantized": {"quantized_safetensors_sha256": qmeta["files"]["quantized.safetensors"]}}
         manifest = {
-            "schema_version": ARTIFACT_VERSION, "kind": "sdd-deployable", "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "files": files,
-            "sources": dict(qmeta["sources"], quantized={"path": str(quantized), "quant_json_sha256": sha256_file(quantized / "quant.json")}),
+            "schema_version": ARTIFACT_VERSION, "kind": "sdd-deployable",
+            "files": files, "sources": sources,
             "model_config": qmeta["model_config"], "schedule": qmeta["schedule"], "features": qmeta["features"],
             "quant_config": qmeta["quant_config"],
-            "planner": {"sampler": "ddim", "steps": len(qmeta["timesteps"]), "candidates": K, "guidance": qmeta["quant_config"]["guidance"]},
+            "planner": {"sampler": "ddim", "steps": len(qmeta["timesteps"]), "timesteps": list(qmeta["timesteps"]),
+                        "candidates": K, "guidance": qmeta["quant_config"]["guidance"], "selection": "cost"},
             "policy": qmeta["policy"], "calibration": qmeta["calibration"], "timesteps": qmeta["timesteps"],
             "normalization": qmeta["normalization"],
             "versions": {"torch": torch.__version__, "toolchain": __version__, "python": platform.python_version()},
@@ -349,22 +382,31 @@ def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> d
         manifest["manifest_sha256"] = hashlib.sha256(body.encode()).hexdigest()
         with atomic_file(tmp / "manifest.json", "w") as f:
             f.write(canonical(manifest))
+        qrun = qmeta.get("run") if isinstance(qmeta.get("run"), dict) else {}
+        dpath = (qrun.get("dataset") or {}).get("path") or (qsrc.get("dataset") or {}).get("path")
+        write_json(tmp / RUN_RECORD, {
+            "kind": "sdd-deployable-run", "note": "not hashed by manifest.json: when and from where this artifact was built",
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "export_s": export_s,
+            "manifest_sha256": manifest["manifest_sha256"],
+            "quantized": {"path": str(quantized.resolve()), "quant_json_sha256": sha256_file(quantized / "quant.json")},
+            "quantize": {"wall_s": qreport.get("wall_s"), "created": qrun.get("created")},
+            "student": qrun.get("student") or qsrc.get("student"),
+            "dataset": None if not dpath else {"path": str(dpath), "relative": relative_to_dir(dpath, out_dir),
+                                               "manifest_sha256": (qrun.get("dataset") or {}).get("manifest_sha256")}})
     return {"out": str(out_dir), "files": {n: v["bytes"] for n, v in files.items()}, "export_s": export_s,
             "encoder_check_max_abs_diff": enc_check, "denoiser_step_check_max_abs_diff": step_check,
             "weights_bytes": manifest["weights_bytes"]}
 
 
 def read_manifest(path: str | Path) -> dict:
-    """The deployable's manifest, its own digest and every listed file verified."""
+    """The deployable's manifest, its own digest and every listed file verified; the directory
+    holds exactly the listed files, manifest.json and the unhashed run record (run.json)."""
     path = Path(path)
     mf = path / "manifest.json"
     if not mf.is_file():
         raise InputError(path, "not a deployable artifact (no manifest.json); pass the directory `sddt export` wrote")
     raw = mf.read_bytes()
-    try:
-        manifest = json.loads(raw.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(mf, f"is not valid JSON ({e})") from None
+    manifest = strict_json.loads(raw, mf)
     if not isinstance(manifest, dict) or manifest.get("kind") != "sdd-deployable":
         raise InputError(mf, "not an SDD deployable manifest")
     if manifest.get("schema_version") != ARTIFACT_VERSION:
@@ -376,17 +418,98 @@ def read_manifest(path: str | Path) -> dict:
     if raw.decode() != canonical(manifest):
         raise InputError(mf, "is not in its canonical form (modified)")
     files = manifest.get("files")
-    if not isinstance(files, dict) or set(ARTIFACT_FILES) - set(files):
-        raise InputError(mf, f"does not list every artifact file {list(ARTIFACT_FILES)} (incomplete)")
+    if not isinstance(files, dict) or set(files) != set(ARTIFACT_FILES):
+        got = sorted(files) if isinstance(files, dict) else files
+        raise InputError(mf, f"must list exactly the artifact files {list(ARTIFACT_FILES)}, lists {got!r}")
+    allowed = set(files) | {"manifest.json", RUN_RECORD}
+    for entry in sorted(path.iterdir()):
+        if entry.name not in allowed:
+            what = "a directory" if entry.is_dir() else "a file"
+            raise InputError(entry, f"{what} that manifest.json does not list (an artifact is exactly its manifest's files); "
+                                    "remove it or re-export")
     for name, entry in files.items():
         f = path / name
-        if not f.is_file():
-            raise InputError(f, "listed in manifest.json but missing (incomplete artifact)")
+        if not isinstance(entry, dict):
+            raise InputError(mf, f"files.{name} is not an object with sha256 and bytes")
+        if f.is_symlink() or not f.is_file():
+            raise InputError(f, "listed in manifest.json but missing or not a regular file (incomplete artifact)")
         if f.stat().st_size != entry.get("bytes"):
             raise InputError(f, f"has {f.stat().st_size} bytes, manifest.json says {entry.get('bytes')} (truncated or padded)")
         if sha256_file(f) != entry.get("sha256"):
             raise InputError(f, "content does not match its SHA-256 in manifest.json (damaged or modified)")
+    planner_section(manifest, mf)
     return manifest
+
+
+GUIDANCE_MODES = ("off", "fixed", "dynamic")
+SELECTION_MODES = ("cost", "base")
+
+
+def planner_section(manifest: dict, where) -> dict:
+    """The manifest's planner section, checked: the one source of the deployable's sampler, DDIM
+    timesteps, K (the static shape of its programs), guidance and selection modes."""
+    p, ts = manifest.get("planner"), manifest.get("timesteps")
+    if not isinstance(p, dict):
+        raise InputError(where, "has no planner section")
+    out = {"sampler": p.get("sampler"), "steps": p.get("steps"), "candidates": p.get("candidates"),
+           "guidance": p.get("guidance"), "selection": p.get("selection", "cost"), "timesteps": p.get("timesteps", ts)}
+    isint = lambda v: isinstance(v, int) and not isinstance(v, bool)  # noqa: E731
+    problems = []
+    if out["sampler"] != "ddim":
+        problems.append(f"sampler {out['sampler']!r} is not 'ddim'")
+    if not isint(out["candidates"]) or out["candidates"] < 1:
+        problems.append(f"candidates {out['candidates']!r} is not a positive integer")
+    if out["guidance"] not in GUIDANCE_MODES:
+        problems.append(f"guidance {out['guidance']!r} is not one of {GUIDANCE_MODES}")
+    if out["selection"] not in SELECTION_MODES:
+        problems.append(f"selection {out['selection']!r} is not one of {SELECTION_MODES}")
+    if not isinstance(ts, list) or not ts or not all(isint(t) for t in ts) or out["timesteps"] != ts or out["steps"] != len(ts):
+        problems.append(f"steps {out['steps']!r} / timesteps do not agree with the manifest's timesteps")
+    if problems:
+        raise InputError(where, "planner section: " + "; ".join(problems))
+    return out
+
+
+def planner_config(manifest: dict, where):
+    """The PlannerConfig the deployable runs with, from its manifest's planner section."""
+    from toolchain.diffusion.samplers import SamplerSpec
+    from toolchain.planning.guidance import GuidanceConfig
+    from toolchain.planning.planner import PlannerConfig
+    from toolchain.planning.selection import SelectionConfig
+
+    p = planner_section(manifest, where)
+    return PlannerConfig(num_candidates=p["candidates"], sampler=SamplerSpec("ddim", p["steps"]),
+                         guidance=GuidanceConfig(mode=p["guidance"]), selection=SelectionConfig(mode=p["selection"]))
+
+
+def read_run_record(path: str | Path) -> dict:
+    """The artifact's unhashed run record ({} when there is none)."""
+    f = Path(path) / RUN_RECORD
+    if not f.is_file():
+        return {}
+    rec = strict_json.load_file(f)
+    if not isinstance(rec, dict):
+        raise InputError(f, "is not a run record (a JSON object)")
+    return rec
+
+
+def artifact_dataset(path: str | Path, manifest: dict, override: str | Path | None = None) -> Path:
+    """The dataset an artifact was built from: --data (override), else where its run record says
+    (relative to the artifact, then absolute), verified against the content hash in the manifest."""
+    if override is not None:
+        return Path(override)
+    path = Path(path)
+    d = read_run_record(path).get("dataset")
+    content = ((manifest.get("sources") or {}).get("dataset") or {}).get("content_sha256")
+    paths = []
+    if isinstance(d, dict):
+        if isinstance(d.get("relative"), str):
+            paths.append(path.resolve() / d["relative"])
+        if isinstance(d.get("path"), str):
+            paths.append(Path(d["path"]))
+    if not paths or not content:
+        raise InputError(path, "records no dataset location (no run.json dataset entry or no dataset hash); pass --data")
+    return locate_dataset(None, path, paths, content_sha=content)
 
 
 def load_artifact(path: str | Path, int8_kernel: str = "emulate", fp16: str = "emulate", device: str = "cpu") -> tuple[DeployModel, dict]:

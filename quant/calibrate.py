@@ -23,13 +23,14 @@ from quant.observers import ActivationObserver, smoothing, weight_ranges
 from quant.policy import PrecisionPolicy, default_policy, layer_kind
 from toolchain.diffusion.samplers import SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
+from toolchain.evaluation.metrics import ade_fde
 from toolchain.planning.guidance import GuidanceConfig
 from toolchain.planning.planner import Planner, PlannerConfig
 from toolchain.progress import Progress
 
 
 def planner_config(cfg: QuantConfig) -> PlannerConfig:
-    return PlannerConfig(num_candidates=cfg.candidates, sampler=SamplerSpec("ddim", cfg.steps, spacing=cfg.spacing),
+    return PlannerConfig(num_candidates=cfg.candidates, sampler=SamplerSpec("ddim", cfg.steps or 15, spacing=cfg.spacing or "trailing"),
                          guidance=GuidanceConfig(mode=cfg.guidance))
 
 
@@ -49,11 +50,6 @@ def plan_scenes(model, schedule: NoiseSchedule, pcfg: PlannerConfig, ds, idx: np
         if progress is not None:
             progress.update(len(idx[lo:lo + batch]))
     return torch.cat(out)
-
-
-def ade_fde(a: torch.Tensor, b: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    d = (a[..., :2] - b[..., :2]).norm(dim=-1)
-    return d.mean(-1).numpy(), d[..., -1].numpy()
 
 
 def summary(a: np.ndarray) -> dict:

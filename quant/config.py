@@ -18,8 +18,8 @@ class QuantConfig:
     calib_scenes: int = 128          # train-split scenes the calibration plans (issue: at least 128)
     calib_batch: int = 16            # scenes per planning call during calibration
     candidates: int = 16             # K, as deployed
-    steps: int = 15                  # DDIM steps (paper section V-F)
-    spacing: str = "trailing"        # DDIM timestep spacing (999, 932, ..., 66)
+    steps: int | None = None         # DDIM steps; None: the student's deployment timesteps (its checkpoint's
+    spacing: str | None = None       # `deploy` record; DDIM-15 trailing for a teacher). Set, they must agree with it.
     guidance: str = "dynamic"        # calibration runs the deployment loop, guidance included
     seed: int = 0                    # scene choice and sampler noise
     combine: str = "max"             # how the 15 per-step ranges become a scale: max | mean | pooled | per-step
@@ -43,8 +43,11 @@ class QuantConfig:
         bad = {k: v for k, v in obs.items() if k not in LAYER_KINDS or v not in OBSERVERS}
         if bad:
             raise ValueError(f"observers: unknown layer kinds or observers {bad} (kinds {LAYER_KINDS}, observers {OBSERVERS})")
-        if min(self.calib_scenes, self.calib_batch, self.candidates, self.steps, self.samples_per_step) < 1:
+        if min(self.calib_scenes, self.calib_batch, self.candidates, self.samples_per_step,
+               1 if self.steps is None else self.steps) < 1:
             raise ValueError("calib_scenes, calib_batch, candidates, steps and samples_per_step must be >= 1")
+        if self.spacing not in (None, "trailing", "leading", "linspace"):
+            raise ValueError(f"spacing must be trailing, leading or linspace, got {self.spacing!r}")
         if self.guidance not in ("off", "fixed", "dynamic"):
             raise ValueError(f"guidance must be off, fixed or dynamic, got {self.guidance!r}")
         if not 0 <= self.smooth_alpha <= 1:

@@ -29,7 +29,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from teacher.attention import NEG
-from quant.fakequant import ACT_QMAX, ACT_QMIN, round_fp16
+from quant.fakequant import ACT_QMAX, ACT_QMIN, quantize, round_fp16
 
 INT8_KERNELS = ("emulate", "int")
 FP16_MODES = ("emulate", "fp32", "native")
@@ -132,12 +132,13 @@ class Int8Linear(DeployLinear):
         self.register_buffer("bias", bias.float().contiguous())
         self.register_buffer("input_scale", input_scale.float().reshape(-1).contiguous())
         # SmoothQuant factors (None: no smoothing): the input is divided per channel before
-        # quantization (on the target this folds into the preceding normalisation / modulation)
-        self.register_buffer("input_smooth_inv", None if input_smooth is None else (1.0 / input_smooth.float()).contiguous())
-        self._wf = self._mult = self._rescale = None
+        # quantization (on the target this folds into the preceding normalisation / modulation),
+        # exactly as the calibration observer divided it
+        self.register_buffer("input_smooth", None if input_smooth is None else input_smooth.float().contiguous())
+        self._wf = self._rescale = None
 
     def _apply(self, fn, recurse=True):
-        self._wf = self._mult = self._rescale = None
+        self._wf = self._rescale = None
         return super()._apply(fn, recurse)
 
     def _scale(self) -> torch.Tensor:
@@ -145,18 +146,16 @@ class Int8Linear(DeployLinear):
         return s[self.state.step] if s.numel() > 1 else s[0]
 
     def _derived(self):
-        """Per-step input multipliers (smoothing / s) and output rescales (s s_w), computed once."""
-        if self._mult is None or self._mult.device != self.input_scale.device:
-            s = self.input_scale[:, None]
-            self._mult = (1.0 / s) if self.input_smooth_inv is None else self.input_smooth_inv[None] / s
-            self._rescale = s * self.weight_scale[None]
+        """The step's input scale s and output rescale (s s_w), the latter computed once."""
+        if self._rescale is None or self._rescale.device != self.input_scale.device:
+            self._rescale = self.input_scale[:, None] * self.weight_scale[None]
         i = self.state.step if self.input_scale.numel() > 1 else 0
-        return self._mult[i], self._rescale[i]
+        return self.input_scale[i], self._rescale[i]
 
     def forward(self, x):
-        # one multiplier folds the smoothing and 1 / s (the same expression in both paths)
-        mult, rescale = self._derived()
-        q = torch.round(x * mult).clamp_(ACT_QMIN, ACT_QMAX)
+        # the one quantization expression (quant.fakequant.quantize), in both the integer and the emulated path
+        s, rescale = self._derived()
+        q = quantize(x if self.input_smooth is None else x / self.input_smooth, s, ACT_QMIN, ACT_QMAX)
         if self.state.int8_kernel == "int" and _int_mm_ok(q, self.out_features):
             self.state.record(self.name, "int8")
             lead = q.shape[:-1]

@@ -42,6 +42,7 @@ from toolchain.diffusion.samplers import DDIMSampler, ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
 from toolchain.errors import InputError
 from toolchain.progress import Progress
+from toolchain.provenance import dataset_record
 from toolchain.training import batch_indices, fit, setup_device, to_device
 
 CACHE_FORMAT = "1"
@@ -338,7 +339,7 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "distill_config": dcfg.to_dict(), "schedule": schedule_cfg.to_dict(), "normalization": tmeta["normalization"],
             "features": tmeta["features"], "teacher": teacher_info, "init": init,
             "deploy": {"sampler": "ddim", "steps": dcfg.ddim_steps, "spacing": dcfg.ddim_spacing, "timesteps": timesteps},
-            "dataset": {"path": str(Path(data_dir)), "manifest_sha256": sha256_file(Path(data_dir) / "manifest.json")},
+            "dataset": dataset_record(data_dir),
             "teacher_cache": {"key": cache["key"]}}
     try:
         summary = fit(out=out_dir, model=student, aux=proj, cfg=cfg, meta=meta, loss_fn=loss_fn, val_fn=val_fn,

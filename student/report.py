@@ -5,8 +5,10 @@ FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` on a real call (
 linear layers and attention matmuls; elementwise work is not counted): the encoder once per call,
 the denoiser once per step for K candidates, so a call costs encoder + steps x denoiser(K).
 Fidelity: the selected plan (K candidates, dynamic guidance, cost-based selection, the same seed)
-of the student with DDIM-15 against the teacher's with DDPM-1000 and with DDIM-15, ADE / FDE in
-metres over the 5-s horizon.
+of the student with its deployment DDIM timesteps (its checkpoint's `deploy.timesteps`, DDIM-15 by
+default; the report's keys name the step count, e.g. `student_ddim15_vs_teacher_ddpm1000`) against
+the teacher's with DDPM-1000 and with the same DDIM timesteps, ADE / FDE in metres over the 5-s
+horizon.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from toolchain.dataset.loader import DriveDataset
-from toolchain.diffusion.samplers import SamplerSpec
+from toolchain.diffusion.samplers import SamplerSpec, ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule
+from toolchain.evaluation.metrics import ade_fde
 from toolchain.planning.planner import Planner, PlannerConfig
 from toolchain.progress import Progress
 
@@ -45,18 +48,17 @@ def flops_per_call(model, batch: dict, candidates: int = 16, steps: int = 15) ->
             "call_flops": enc + steps * den}
 
 
-def _ade_fde(a: torch.Tensor, b: torch.Tensor) -> tuple[list[float], list[float]]:
-    d = (a[..., :2] - b[..., :2]).norm(dim=-1)
-    return d.mean(-1).tolist(), d[..., -1].tolist()
-
-
 @torch.no_grad()
 def fidelity(teacher, student, schedule: NoiseSchedule, ds: DriveDataset, scenes: int = 64, candidates: int = 16,
-             batch: int = 16, seed: int = 0, teacher_ddpm: bool = True, quiet: bool = False) -> dict:
+             batch: int = 16, seed: int = 0, teacher_ddpm: bool = True, quiet: bool = False,
+             timesteps: list[int] | None = None) -> dict:
     idx = np.unique(np.linspace(0, len(ds) - 1, min(scenes, len(ds))).astype(np.int64))
+    timesteps = list(timesteps) if timesteps else ddim_timesteps(schedule.T, 15)
+    n = len(timesteps)
     mk = lambda m, spec: Planner(m, schedule, PlannerConfig(num_candidates=candidates, sampler=spec))  # noqa: E731
-    ddim = SamplerSpec("ddim", 15)
-    planners = {"teacher_ddim15": mk(teacher, ddim), "student_ddim15": mk(student, ddim)}
+    ddim = SamplerSpec("ddim", n)
+    td, sd = f"teacher_ddim{n}", f"student_ddim{n}"
+    planners = {td: mk(teacher, ddim), sd: mk(student, ddim)}
     if teacher_ddpm:
         planners["teacher_ddpm1000"] = mk(teacher, SamplerSpec("ddpm", 1000))
     res = {k: [] for k in planners}
@@ -65,39 +67,46 @@ def fidelity(teacher, student, schedule: NoiseSchedule, ds: DriveDataset, scenes
         for s in range(0, len(idx), batch):
             b = ds.gather(idx[s:s + batch])
             for k, p in planners.items():
-                res[k].append(p.plan(b, seed=seed + s).plan.cpu())
+                res[k].append(p.plan(b, seed=seed + s, timesteps=None if k == "teacher_ddpm1000" else timesteps).plan.cpu())
             gt.append(b["ego_future"])
             bar.update(len(b["style"]))
     plans = {k: torch.cat(v) for k, v in res.items()}
     expert = torch.cat(gt)
-    out = {"scenes": int(len(idx)), "candidates": candidates, "split": ds.split}
+    out = {"scenes": int(len(idx)), "candidates": candidates, "split": ds.split, "ddim_timesteps": timesteps}
 
     def pair(a, b):
-        ade, fde = _ade_fde(plans[a], plans[b] if b != "expert" else expert)
+        ade, fde = ade_fde(plans[a], plans[b] if b != "expert" else expert)
         return {"ade": round(float(np.mean(ade)), 4), "fde": round(float(np.mean(fde)), 4)}
 
-    ref = "teacher_ddpm1000" if teacher_ddpm else "teacher_ddim15"
-    out["student_ddim15_vs_" + ref] = pair("student_ddim15", ref)
-    out["student_ddim15_vs_teacher_ddim15"] = pair("student_ddim15", "teacher_ddim15")
+    ref = "teacher_ddpm1000" if teacher_ddpm else td
+    out[f"{sd}_vs_" + ref] = pair(sd, ref)
+    out[f"{sd}_vs_{td}"] = pair(sd, td)
     if teacher_ddpm:
-        out["teacher_ddim15_vs_teacher_ddpm1000"] = pair("teacher_ddim15", "teacher_ddpm1000")
+        out[f"{td}_vs_teacher_ddpm1000"] = pair(td, "teacher_ddpm1000")
     for k in plans:
         out[f"{k}_vs_expert"] = pair(k, "expert")
     return out
 
 
 def distill_report(teacher, student, schedule: NoiseSchedule, data_dir, split: str = "val", scenes: int = 64,
-                   teacher_ddpm: bool = True, quiet: bool = False) -> dict:
+                   teacher_ddpm: bool = True, quiet: bool = False, timesteps: list[int] | None = None,
+                   candidates: int = 16) -> dict:
+    """timesteps: the student's deployment DDIM timesteps (its checkpoint's deploy.timesteps);
+    None: DDIM-15 trailing. The `*_ddim15` ratio keys are kept for the default and name the
+    actual step count otherwise."""
     ds = DriveDataset(data_dir, split)
     b = ds.gather(np.arange(1))
-    ft, fs = flops_per_call(teacher, b), flops_per_call(student, b)
-    rep = {"teacher": ft, "student": fs,
+    timesteps = list(timesteps) if timesteps else ddim_timesteps(schedule.T, 15)
+    n = len(timesteps)
+    ft, fs = flops_per_call(teacher, b, candidates, n), flops_per_call(student, b, candidates, n)
+    rep = {"teacher": ft, "student": fs, "ddim_timesteps": timesteps,
            "ratios": {"parameters": round(ft["parameters"] / fs["parameters"], 2),
                       "denoiser_step_flops": round(ft["denoiser_step_flops"] / fs["denoiser_step_flops"], 2),
                       "encoder_flops": round(ft["encoder_flops"] / fs["encoder_flops"], 2),
-                      "call_flops_ddim15": round(ft["call_flops"] / fs["call_flops"], 2),
-                      "teacher_ddpm1000_call_vs_student_ddim15_call":
+                      f"call_flops_ddim{n}": round(ft["call_flops"] / fs["call_flops"], 2),
+                      f"teacher_ddpm1000_call_vs_student_ddim{n}_call":
                           round((ft["encoder_flops"] + 1000 * ft["denoiser_step_flops"]) / fs["call_flops"], 1)}}
     if scenes > 0 and len(ds):
-        rep["fidelity"] = fidelity(teacher, student, schedule, ds, scenes=scenes, teacher_ddpm=teacher_ddpm, quiet=quiet)
+        rep["fidelity"] = fidelity(teacher, student, schedule, ds, scenes=scenes, candidates=candidates,
+                                   teacher_ddpm=teacher_ddpm, quiet=quiet, timesteps=timesteps)
     return rep

@@ -38,6 +38,15 @@ from teacher.config import ModelConfig
 
 NUM_CLASSES = 4  # OBJECT_CLASSES
 KAPPA_MIN = 1e-4
+RHO_MAX = 20.0   # rho for kappa = 1 (the logit is infinite there; sigmoid(20) is 1 to 2e-9)
+
+
+def rho_for_kappa(kappa: float) -> float:
+    """The inverse of kappa = KAPPA_MIN + (1 - KAPPA_MIN) sigmoid(rho), for kappa in (KAPPA_MIN, 1]."""
+    if not KAPPA_MIN < kappa <= 1:
+        raise ValueError(f"kappa must be in ({KAPPA_MIN:g}, 1], got {kappa!r}")
+    u = (kappa - KAPPA_MIN) / (1 - KAPPA_MIN)
+    return math.log(u / (1 - u)) if u < 1 else RHO_MAX
 
 
 def _mlp(i: int, h: int, o: int) -> nn.Sequential:
@@ -112,8 +121,7 @@ class DistanceAwareAttention(nn.Module):
         self.range = cfg.perception_range
         # kappa = KAPPA_MIN + (1 - KAPPA_MIN) sigmoid(rho): in (0, 1] whatever rho becomes (a bare
         # sigmoid underflows to 0 in float32); fixed for the static variant (a buffer then)
-        u = (cfg.kappa_init - KAPPA_MIN) / (1 - KAPPA_MIN)
-        rho = math.log(u / (1 - u)) if u < 1 else 20.0
+        rho = rho_for_kappa(cfg.kappa_init)
         if self.variant == "learnable":
             self.rho = nn.Parameter(torch.tensor(rho))
         else:
@@ -179,7 +187,6 @@ class StyleAwareEncoder(nn.Module):
         mask, the pooled scene vector and the style embedding."""
         ego, agents = inp["ego_hist"], inp["agents"]                      # (B,T,7), (B,N,T,8)
         B, N, T, _ = agents.shape
-        D = self.cfg.d_model
         agent_mask = inp["agents_mask"]
         valid = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=ego.device), inp["agents_valid"]], 1)   # (B, A)
         mask = torch.cat([inp["ego_hist_mask"][:, None], agent_mask], 1) & valid[..., None]                 # (B, A, T)

@@ -23,28 +23,37 @@ NORM_KEYS = ("ego_hist", "agents", "lanes", "lanes_attr", "lights", "ego_future"
 class Normalizer(nn.Module):
     """Per-channel standardisation with the train split's statistics (stored with the model)."""
 
-    def __init__(self, stats: dict | None, cfg: ModelConfig):
+    def __init__(self, stats: dict, cfg: ModelConfig):
         super().__init__()
+        # No silent identity: a model without its dataset's statistics would plan on unscaled inputs.
+        if not isinstance(stats, dict):
+            raise ValueError("normalisation statistics are missing (the model needs its train split's normalization.json)")
         self.time_stride = cfg.time_stride
         self.ego_history = cfg.ego_history
         self.ego_speed_only = cfg.ego_state == "speed"
         dims = {"ego_hist": 7, "agents": 8, "lanes": 8, "lanes_attr": 6, "lights": 6, "ego_future": 3}
         for k in NORM_KEYS:
-            mean = torch.zeros(dims[k]) if stats is None else torch.tensor(stats[k]["mean"], dtype=torch.float32)
-            std = torch.ones(dims[k]) if stats is None else torch.tensor(stats[k]["std"], dtype=torch.float32)
+            if not isinstance(stats.get(k), dict):
+                raise ValueError(f"normalisation statistics lack {k!r}")
+            mean = torch.tensor(stats[k]["mean"], dtype=torch.float32)
+            std = torch.tensor(stats[k]["std"], dtype=torch.float32)
             if mean.shape != (dims[k],) or std.shape != (dims[k],):
                 raise ValueError(f"normalisation statistics for {k} have the wrong size")
+            if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std > 0).all()):
+                raise ValueError(f"normalisation statistics for {k} are not finite with a positive std")
             self.register_buffer(f"{k}_mean", mean)
             self.register_buffer(f"{k}_std", std)
         F = cfg.future
-        pca = None if stats is None else stats.get("ego_future_pca")
-        if stats is not None and pca is None:
+        pca = stats.get("ego_future_pca")
+        if not isinstance(pca, dict):
             raise ValueError("normalisation statistics lack 'ego_future_pca' (dataset built by an older sddt; rebuild it)")
-        mean = torch.zeros(2 * F) if pca is None else torch.tensor(pca["mean"], dtype=torch.float32)
-        comps = torch.eye(2 * F) if pca is None else torch.tensor(pca["components"], dtype=torch.float32)
-        std = torch.ones(2 * F) if pca is None else torch.tensor(pca["std"], dtype=torch.float32)
+        mean = torch.tensor(pca["mean"], dtype=torch.float32)
+        comps = torch.tensor(pca["components"], dtype=torch.float32)
+        std = torch.tensor(pca["std"], dtype=torch.float32)
         if mean.shape != (2 * F,) or comps.shape != (2 * F, 2 * F) or std.shape != (2 * F,):
             raise ValueError(f"trajectory whitening statistics must be of size {2 * F}")
+        if not (torch.isfinite(mean).all() and torch.isfinite(comps).all() and torch.isfinite(std).all() and (std > 0).all()):
+            raise ValueError("trajectory whitening statistics are not finite with a positive std")
         self.F = F
         self.register_buffer("traj_mean", mean)
         self.register_buffer("traj_basis", comps)     # columns: principal directions
@@ -101,7 +110,7 @@ class Normalizer(nn.Module):
 
 
 class SDDPlanner(nn.Module):
-    def __init__(self, cfg: ModelConfig, norm_stats: dict | None = None):
+    def __init__(self, cfg: ModelConfig, norm_stats: dict):
         super().__init__()
         self.cfg = cfg
         self.normalizer = Normalizer(norm_stats, cfg)

@@ -24,6 +24,7 @@ from toolchain.checkpoint import load_into, load_tensors, read_meta
 from toolchain.dataset.loader import DriveDataset, read_manifest, read_normalization
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
 from toolchain.errors import InputError
+from toolchain.provenance import dataset_record
 from toolchain.training import batch_indices, fit, lr_at, setup_device, to_device  # noqa: F401  (re-exported)
 
 PRESETS = ("smoke", "default", "paper")
@@ -250,7 +251,7 @@ def train(data_dir: str | Path, out_dir: str | Path, model_overrides: dict, cfg:
     model = SDDPlanner(mcfg, norm).to(dev)
     meta = {"kind": "sdd-teacher", "model_config": mcfg.to_dict(), "train_config": cfg.to_dict(),
             "schedule": schedule_cfg.to_dict(), "normalization": norm, "features": manifest["config"]["features"],
-            "dataset": {"path": str(Path(data_dir)), "manifest_sha256": _sha_manifest(data_dir)}}
+            "dataset": dataset_record(data_dir)}
     per_rank = cfg.batch_size // dist_info.world
     lo = dist_info.rank * per_rank
     reps = cfg.noise_per_sample

@@ -42,6 +42,44 @@ def test_head_on_collision_and_static_and_rear_end():
     assert no_collision(ego, EGO, agents(np.tile([[0.0, 10.0]], (T, 1))))[0] == 1.0
 
 
+def test_ade_fde_is_one_function_on_known_answers():
+    from quant import calibrate
+    from student import report
+    from toolchain.evaluation.metrics import ade_fde, displacement_errors
+
+    expert = straight(10.0, T=11)
+    shifted = expert.copy()
+    shifted[:, 1] += 3.0
+    shifted[-1, 0] += 4.0                              # last point 5 m off (3-4-5), the others 3 m
+    assert displacement_errors(shifted, expert) == pytest.approx(((10 * 3.0 + 5.0) / 11, 5.0))
+    assert displacement_errors(shifted[:5], expert) == pytest.approx((3.0, 3.0))   # the common horizon
+    batch = torch.tensor(np.stack([expert, shifted]), dtype=torch.float32)[None]     # (1, 2, T, 3), torch
+    ade, fde = ade_fde(batch, torch.tensor(expert, dtype=torch.float32))
+    assert ade.shape == (1, 2) and np.allclose(ade, [[0.0, 35 / 11]]) and np.allclose(fde, [[0.0, 5.0]])
+    assert calibrate.ade_fde is ade_fde and report.ade_fde is ade_fde and not hasattr(report, "_ade_fde")
+
+
+def test_idm_is_one_function_with_known_answers():
+    from toolchain.evaluation import baselines, closed_loop
+    from toolchain.synth import traffic
+    from toolchain.synth.traffic import idm_acceleration
+
+    assert baselines.idm_acceleration is idm_acceleration and closed_loop.idm_acceleration is idm_acceleration
+    a, b, T, s0 = 1.5, 2.0, 1.5, 2.0
+    assert idm_acceleration(0.0, 10.0, np.inf, 0.0, a, b, T, s0) == pytest.approx(a)           # free road, standing
+    assert idm_acceleration(10.0, 10.0, np.inf, 0.0, a, b, T, s0) == pytest.approx(0.0)        # at the desired speed
+    # equilibrium behind a leader at the same speed: gap s* = s0 + v T gives a (1 - (v/v0)^4 - 1)
+    v, v0 = 5.0, 10.0
+    assert idm_acceleration(v, v0, s0 + v * T, v, a, b, T, s0) == pytest.approx(-a * (v / v0) ** 4)
+    assert idm_acceleration(10.0, 10.0, 0.0, 0.0, a, b, T, s0) == -8.0                        # contact: hardest braking
+    assert idm_acceleration(20.0, 10.0, np.inf, 0.0, a, b, T, s0, free_floor=True) == pytest.approx(-b)
+    assert idm_acceleration(0.0, 10.0, np.inf, 0.0, a, b, T, s0, a_hi=1.0) == 1.0
+    vec = idm_acceleration(np.array([0.0, 10.0]), 10.0, np.array([np.inf, 0.0]), 0.0, a, b, T, s0)
+    assert np.allclose(vec, [a, -8.0])
+    # the simulated drivers' variant: floors and limits as named constants
+    assert traffic.SYNTH_IDM_GAP_FLOOR == 0.2 and traffic.SYNTH_IDM_MIN_DECEL == -9.0
+
+
 def test_leaving_the_road():
     road = [np.array([[-10, -2.0], [200, -2.0], [200, 2.0], [-10, 2.0]])]
     assert drivable_area_compliance(straight(), EGO, road)[0] == 1.0

@@ -1,5 +1,5 @@
 """The latency model and the gates: roofline maths on hand cases, predictions that grow with
-steps, candidates and slower power modes, stages summing to the total, every profile parsing with
+steps, candidates and slower power modes, a profile twice as slow doubling every stage, every profile parsing with
 a source for each number, gate logic (fail closed, baseline regression both ways), JUnit output."""
 
 import math
@@ -107,12 +107,44 @@ def _predict(model, batch, profile, steps=15, k=16):
     return predict(lambda stage: planner.plan(batch, seed=0, stage=stage), [model], profile)
 
 
-def test_predictions_grow_with_steps_candidates_and_slower_modes_and_stages_sum(tiny):
+def _slowed(profile, k: float):
+    """The same profile k times slower: every throughput divided by k, every fixed cost times k."""
+    import copy
+    from dataclasses import replace
+
+    v = copy.deepcopy(profile.values)
+    for sec, key in (("compute", "int8_tops_dense"), ("compute", "fp16_tflops_dense"), ("compute", "fp32_tflops"),
+                     ("memory", "bandwidth_gbps"), ("cpu", "gflops_per_core"), ("cpu", "elementwise_gelems")):
+        if key in v.get(sec, {}):
+            v[sec][key] /= k
+    for sec, key in (("launch", "eager_us"), ("launch", "cuda_graph_us"), ("cpu", "op_dispatch_us"), ("cpu", "autograd_op_us")):
+        if key in v.get(sec, {}):
+            v[sec][key] *= k
+    return replace(profile, name=f"{profile.name}-x{k:g}", values=v)
+
+
+def test_a_profile_twice_as_slow_doubles_every_stage_and_denoise_dominates(tiny):
+    """Replaces a check that the total equals the sum of the stages (true by definition)."""
+    model, batch = tiny
+    maxn = load_profile("orin-agx-64gb-maxn")
+    base = _predict(model, batch, maxn, steps=15, k=16)
+    twice = _predict(model, batch, _slowed(maxn, 2.0), steps=15, k=16)
+    assert set(base["stages"]) == set(twice["stages"]) == {"input", "encoder", "denoise", "selection"}
+    for s in base["stages"]:
+        assert base["stages"][s]["ms"] > 0
+        assert twice["stages"][s]["ms"] == pytest.approx(2 * base["stages"][s]["ms"], rel=1e-3, abs=2e-4)
+    assert twice["total_ms"] == pytest.approx(2 * base["total_ms"], rel=1e-4)
+    # 15 denoiser passes over 16 candidates against one encoder pass: denoising is most of the call
+    st = base["stages"]
+    assert max(st, key=lambda k: st[k]["ms"]) == "denoise" and st["denoise"]["ms"] > 0.5 * base["total_ms"]
+    assert st["denoise"]["ms"] > 5 * st["encoder"]["ms"]
+
+
+def test_predictions_grow_with_steps_candidates_and_slower_modes(tiny):
     model, batch = tiny
     maxn, slow = load_profile("orin-agx-64gb-maxn"), load_profile("orin-agx-64gb-15w")
     base = _predict(model, batch, maxn, steps=5, k=4)
     assert set(base["stages"]) == {"input", "encoder", "denoise", "selection"}
-    assert base["total_ms"] == pytest.approx(sum(s["ms"] for s in base["stages"].values()), abs=1e-3)
     more_steps = _predict(model, batch, maxn, steps=10, k=4)
     more_k = _predict(model, batch, maxn, steps=5, k=16)
     assert more_steps["stages"]["denoise"]["ms"] > base["stages"]["denoise"]["ms"] * 1.5
@@ -245,7 +277,16 @@ def test_replay_prices_every_op_and_applies_the_glue_per_op(tiny, tmp_path):
     assert all(t is not None and t > 0 for t in table)           # every signature replays on its kept inputs
     a, b = price_replay(trace, _host(tmp_path, 0.0), table), price_replay(trace, _host(tmp_path, 2.0), table)
     assert set(a["stages"]) == {"input", "encoder", "denoise", "selection"}
-    assert a["total_ms"] == pytest.approx(sum(s["ms"] for s in a["stages"].values()), abs=1e-3)
+    # each op lands in its own stage: with every replayed op at exactly 1 ms (views at the profile's
+    # 1 us, glue 0 and 3 us under autograd), a stage costs its op counts (was: total == sum of
+    # stages, true by definition)
+    ones = price_replay(trace, _host(tmp_path, 0.0), [1e-3] * len(table))
+    for name, st in ones["stages"].items():
+        ops = [o for o in trace.ops if o.stage == name]
+        n_view = sum(o.kind == "view" for o in ops)
+        n_grad = sum(o.kind != "view" and o.autograd for o in ops)
+        assert st["ms"] == pytest.approx((len(ops) - n_view) * 1.0 + n_view * 1e-3 + n_grad * 3e-3, abs=1e-3)
+    assert ones["stages"]["denoise"]["ms"] > ones["stages"]["encoder"]["ms"]      # 3 denoiser passes vs one encoder
     plain = sum(1 for o in trace.ops if o.kind != "view" and not o.autograd)
     assert b["total_ms"] - a["total_ms"] == pytest.approx(plain * 2.0e-3, rel=1e-3)
     views = sum(1 for o in trace.ops if o.kind == "view")
@@ -262,3 +303,113 @@ def test_only_the_glue_may_be_negative(tmp_path):
     p.write_text(HOST_TOML.replace("GLUE", "0.0").replace("view_us = { value = 1.0", "view_us = { value = -1.0"))
     with pytest.raises(InputError, match="non-negative"):
         load_profile(p)
+
+
+# ---- where profiles live: shipped read-only, the host calibration outside the package ----------------
+FAKE_MEASUREMENT = {"int8_tops": 0.05, "fp16_tflops": 0.01, "fp32_tflops": 0.02, "bandwidth_gbps": 20.0, "dram_gbps": 8.0,
+                    "dispatch_us": 4.0, "autograd_op_us": 9.0, "elementwise_gelems": 1.0, "view_us": 1.0, "glue_us": 2.0,
+                    "glue_autograd_us": 3.0, "threads": 1, "cpu": "fake", "cores": 2, "torch": "x", "shape": [2, 2, 2]}
+
+
+def _snapshot(d):
+    from pathlib import Path
+
+    d = Path(str(d))
+    return {p: p.stat().st_mtime_ns for p in d.rglob("*")}
+
+
+@pytest.fixture()
+def fake_calibration(monkeypatch, tmp_path):
+    """The user's cache in tmp_path, and a calibration that returns FAKE_MEASUREMENT (counted)."""
+    from toolchain.latency import host
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    calls = []
+
+    def fake(quiet=True):
+        calls.append(1)
+        return dict(FAKE_MEASUREMENT, glue_us=FAKE_MEASUREMENT["glue_us"] + len(calls))   # each measurement differs
+
+    monkeypatch.setattr(host, "calibrate_host", fake)
+    return calls
+
+
+def test_profile_calibrate_writes_the_user_cache_never_the_package(tmp_path, fake_calibration, capsys):
+    """`sddt profile calibrate` wrote profiles/host.toml beside the code; now the user's cache."""
+    import json
+
+    from toolchain import cli
+    from toolchain.latency.profiles import host_profile_path, shipped_profile_dir
+
+    before = _snapshot(shipped_profile_dir())
+    cache = tmp_path / "cache" / "sddt" / "host.toml"
+    assert host_profile_path() == cache
+    with pytest.raises(InputError, match="calibrate") as e:       # not calibrated yet: the hint, the cache's path
+        load_profile("host")
+    assert str(cache) in e.value.line()
+    assert cli.main(["profile", "calibrate", "--quiet"]) == 0 and cache.is_file()
+    assert load_profile("host").path == str(cache) and load_profile("host").device == "cpu"
+    assert _snapshot(shipped_profile_dir()) == before and "host" not in list_profiles()
+    capsys.readouterr()
+    assert cli.main(["profile", "list", "--json"]) == 0
+    assert [p["name"] for p in json.loads(capsys.readouterr().out)["profiles"]][-1] == "host"
+    assert cli.main(["profile", "calibrate", "--out", str(tmp_path / "mine.toml"), "--quiet"]) == 0
+    assert load_profile(tmp_path / "mine.toml").values["cpu"]["glue_us"] == 4.0
+    assert cli.main(["profile", "calibrate", "--out", str(tmp_path), "--quiet"]) == 2    # a directory: bad input
+    # XDG_CACHE_HOME unset or relative (the spec says ignore it): ~/.cache
+    os_env = pytest.MonkeyPatch()
+    try:
+        os_env.setenv("XDG_CACHE_HOME", "rel")
+        os_env.setenv("HOME", str(tmp_path / "home"))
+        assert host_profile_path() == tmp_path / "home" / ".cache" / "sddt" / "host.toml"
+    finally:
+        os_env.undo()
+
+
+def test_validate_host_profile_given_or_calibrated_into_out(tmp_path, fake_calibration):
+    from toolchain.latency.host import validate_host_profile
+
+    given = _host(tmp_path, 1.0)
+    assert validate_host_profile(given.path, tmp_path / "v1").path == given.path and not (tmp_path / "v1").exists()
+    prof = validate_host_profile(None, tmp_path / "v2")                     # calibrated afresh beside the report
+    assert prof.path == str(tmp_path / "v2" / "host.toml") and len(fake_calibration) == 1
+    with pytest.raises(InputError, match="not a host"):                      # a target board is not a host profile
+        validate_host_profile("orin-nx-16gb", tmp_path / "v3")
+    with pytest.raises(InputError, match="no such hardware profile"):
+        validate_host_profile(tmp_path / "missing.toml", tmp_path / "v3")
+    (tmp_path / "cache" / "sddt").mkdir(parents=True)
+    (tmp_path / "cache" / "sddt" / "host.toml").write_text(HOST_TOML.replace("GLUE", "0.5"))
+    assert validate_host_profile("host", tmp_path / "v3").values["cpu"]["glue_us"] == 0.5     # the user's calibration
+
+
+def test_pipeline_validate_key_hashes_the_host_calibration_in_the_run_dir(tmp_path, fake_calibration):
+    """The host calibration is written under the run directory (not into the package) and its
+    content is part of the validate stage's key: a recalibration reruns validate, an unchanged one
+    does not."""
+    from dataclasses import replace
+
+    from toolchain.latency.profiles import shipped_profile_dir
+    from toolchain.pipeline.config import STAGES, load_pipeline_config
+    from toolchain.pipeline.run import Pipeline
+
+    before = _snapshot(shipped_profile_dir())
+    run = tmp_path / "run"
+    cfg = load_pipeline_config("smoke")
+    digests = {n: "0" * 64 for n in STAGES}
+    k1 = Pipeline(cfg, run).key("validate", digests)
+    host = run / "host" / "host.toml"
+    assert host.is_file() and len(fake_calibration) == 1
+    assert Pipeline(cfg, run).key("validate", digests) == k1 and len(fake_calibration) == 1   # kept, not remeasured
+    host.write_text(HOST_TOML.replace("GLUE", "7.0"))                       # recalibrated: another key
+    k2 = Pipeline(cfg, run).key("validate", digests)
+    assert k2 != k1 and Pipeline(cfg, run).key("validate", digests) == k2
+    # [validate] host_profile names a file: its content is hashed the same way
+    mine = _host(tmp_path, 1.0)
+    cfg2 = replace(cfg, validate=replace(cfg.validate, host_profile=mine.path))
+    k3 = Pipeline(cfg2, tmp_path / "run2").key("validate", digests)
+    assert not (tmp_path / "run2" / "host").exists() and len(fake_calibration) == 1
+    (tmp_path / f"host{1.0}.toml").write_text(HOST_TOML.replace("GLUE", "1.25"))
+    assert Pipeline(cfg2, tmp_path / "run2").key("validate", digests) != k3
+    with pytest.raises(InputError, match="not a host"):
+        Pipeline(replace(cfg, validate=replace(cfg.validate, host_profile="orin-nx-16gb")), tmp_path / "r3").key("validate", digests)
+    assert _snapshot(shipped_profile_dir()) == before

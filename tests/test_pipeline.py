@@ -29,6 +29,24 @@ def test_every_preset_parses():
     assert load_pipeline_config("smoke").teacher.preset == "smoke"
 
 
+def test_pipeline_profile_option_reaches_the_validate_stage(tmp_path, monkeypatch):
+    """`sddt pipeline --profile NAME` sets the validate stage's profile (it crashed with a NameError)."""
+    from toolchain import cli
+    from toolchain.pipeline import run as run_mod
+
+    seen = {}
+
+    def fake_run(self, **kw):
+        seen["profile"] = self.cfg.validate.profile
+        return {"exit_code": 0, "stages": {}}
+
+    monkeypatch.setattr(run_mod.Pipeline, "run", fake_run)
+    monkeypatch.setattr(run_mod, "summary_table", lambda s: "")
+    rc = cli.main(["pipeline", "--preset", "smoke", "--profile", "orin-nx-16gb", "--out", str(tmp_path / "run"), "--quiet"])
+    assert rc == 0 and seen["profile"] == "orin-nx-16gb"
+    assert cli.main(["pipeline", "--preset", "smoke", "--profile", "no-such-board", "--out", str(tmp_path / "r2")]) == 2
+
+
 def test_config_files_are_checked(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('preset = "smoke"\n[teacher]\nsteps = 7\n[quantize.quantize]\ncalib_scenes = 3\n')

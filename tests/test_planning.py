@@ -2,8 +2,6 @@
 vehicle in the path; selection returns a feasible plan when every candidate is infeasible or NaN;
 the planner is finite and deterministic for a seed."""
 
-import math
-
 import pytest
 import torch
 

@@ -61,6 +61,42 @@ def test_per_channel_weight_scales_on_a_hand_built_weight():
         quantize_weight(w, s[:2])
 
 
+@pytest.mark.parametrize("kernel", ["emulate", "int"])
+@pytest.mark.parametrize("smooth", [None, torch.tensor([0.5, 2.0, 3.0, 0.7])])
+def test_int8_linear_rounds_with_fakequant_quantize(kernel, smooth):
+    """Int8Linear's activation rounding is fakequant.quantize (the function the error-bound tests
+    check): with identity weights its output is exactly fake_quant(x / smooth, s). Inputs such as
+    4.95 at s = 0.1 round differently as round(x * (1 / s)), the layer's former expression."""
+    s = torch.tensor(0.1)
+    x = torch.tensor([[4.95, -9.15, 0.05, 12.0], [-4.95, 9.15, 0.15, -20.0]])
+    if smooth is not None:
+        x = x * smooth
+    lin = Int8Linear("l", ExecState(kernel), torch.eye(4, dtype=torch.int8), torch.ones(4), torch.zeros(4),
+                     s.reshape(1), smooth)
+    expect = fake_quant(x if smooth is None else x / smooth, s)
+    assert torch.equal(lin(x), expect)
+    assert not torch.equal(torch.round(torch.tensor([4.95, -9.15]) * (1 / s)), q_int(torch.tensor([4.95, -9.15]), s))
+
+
+def test_quant_ablation_variants_are_parsed_as_data_not_evaluated(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "quant_ablation.py"
+    spec = importlib.util.spec_from_file_location("quant_ablation", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg = mod.parse_variant("smooth_alpha=0.5,combine='per-step'", {"calib_scenes": 7})
+    assert cfg.smooth_alpha == 0.5 and cfg.combine == "per-step" and cfg.calib_scenes == 7
+    assert mod.parse_variant('observers = {ff_hidden = "percentile"}').observer_for("ff_hidden") == "percentile"
+    marker = tmp_path / "ran"
+    with pytest.raises(ValueError):                    # eval() would have run this
+        mod.parse_variant(f"x=open({str(marker)!r}, 'w').write('1')")
+    assert not marker.exists()
+    with pytest.raises(ValueError, match="unknown quantize keys"):
+        mod.parse_variant("calib_scene=3")
+
+
 # ---- observers ----------------------------------------------------------------------------------
 def test_observers_and_combination_rules():
     o = {k: ActivationObserver(k, samples=4096) for k in ("minmax", "percentile", "mse")}

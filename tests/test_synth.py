@@ -11,7 +11,7 @@ from toolchain.logformat.reader import read_log
 from toolchain.logformat.topics import STYLES
 from toolchain.synth.config import EGO_STYLES, SynthConfig, plan_logs
 from toolchain.synth.generate import synth
-from toolchain.synth.traffic import MAX_STEER, boxes_overlap
+from toolchain.synth.traffic import MAX_STEER, rects_overlap
 
 
 def _digest(d):
@@ -124,7 +124,20 @@ def test_background_traffic_does_not_overlap_the_ego(logs):
             ego = (log.ego[f, 0], log.ego[f, 1], log.ego[f, 2], log.ego_size[0] - 0.6, log.ego_size[1] - 0.4)
             for st, c in zip(log.obj_state[sl], log.obj_conf[sl]):
                 if c > 0.6 and np.hypot(st[0] - ego[0], st[1] - ego[1]) < 6:
-                    assert not boxes_overlap(ego, (st[0], st[1], st[2], st[5] - 0.6, st[6] - 0.4)), (log.path, f)
+                    assert not rects_overlap(ego, (st[0], st[1], st[2], st[5] - 0.6, st[6] - 0.4)), (log.path, f)
+
+
+def test_one_oriented_box_overlap_test():
+    from toolchain.evaluation import geometry
+    from toolchain.synth import traffic
+
+    assert traffic.boxes_overlap is geometry.boxes_overlap      # the simulator has no SAT of its own
+    car = (0.0, 0.0, 0.0, 4.0, 2.0)
+    assert rects_overlap(car, (3.9, 0.0, 0.0, 4.0, 2.0)) and not rects_overlap(car, (4.1, 0.0, 0.0, 4.0, 2.0))
+    # rotated 45 degrees near the corner: the axis-aligned bounds overlap, the boxes do not
+    assert not rects_overlap(car, (3.0, 2.0, np.pi / 4, 2.0, 1.0))
+    assert rects_overlap(car, (2.2, 1.2, np.pi / 4, 2.0, 1.0))
+    assert rects_overlap(car, (0.0, 0.0, np.pi / 2, 4.0, 2.0))   # a cross
 
 
 def test_style_constants_documented():

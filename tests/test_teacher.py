@@ -31,6 +31,22 @@ def model(dataset_dir):
     return SDDPlanner(cfg, read_normalization(dataset_dir)).eval()
 
 
+def test_normalizer_refuses_missing_or_bad_statistics(dataset_dir):
+    """A model without statistics used to become the identity normaliser silently."""
+    cfg = model_config_for(read_manifest(dataset_dir), TINY)
+    norm = read_normalization(dataset_dir)
+    with pytest.raises(ValueError, match="missing"):
+        SDDPlanner(cfg, None)
+    bad = json.loads(json.dumps(norm))
+    bad["lanes"]["std"][0] = 0.0
+    with pytest.raises(ValueError, match="positive std"):
+        SDDPlanner(cfg, bad)
+    del bad["ego_future_pca"]
+    bad["lanes"]["std"][0] = 1.0
+    with pytest.raises(ValueError, match="ego_future_pca"):
+        SDDPlanner(cfg, bad)
+
+
 def test_shapes(model, batch):
     cond = model.encode(batch)
     B = batch["style"].shape[0]
@@ -61,6 +77,28 @@ def test_invalid_agent_changes_nothing(model, batch):
     keep[:, 1] = False   # the invalid agent's own token
     torch.testing.assert_close(cond["z"][keep], ref_cond["z"][keep], rtol=0, atol=1e-5)
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+
+
+def test_kappa_to_rho_is_one_inverse_used_by_the_cli(model):
+    from teacher.encoder import KAPPA_MIN, rho_for_kappa
+    from toolchain.cli import _override_attention
+
+    layer = model.encoder.agent_attn[0]
+    before = layer.rho.detach().clone()
+    try:
+        for k in (2e-4, 0.1, 0.5, 0.999, 1.0):
+            _override_attention(model, k, None)
+            assert float(layer.rho.detach()) == pytest.approx(rho_for_kappa(k))
+            assert float(layer.kappa.detach()) == pytest.approx(k, rel=1e-5, abs=1e-8)
+        for bad in (0.0, KAPPA_MIN / 2, KAPPA_MIN, 1.5):   # below KAPPA_MIN the inverse used to hit a math domain error
+            with pytest.raises(ValueError):
+                rho_for_kappa(bad)
+            with pytest.raises(InputError, match="kappa"):
+                _override_attention(model, bad, None)
+    finally:
+        with torch.no_grad():
+            for lay in model.encoder.agent_attn:
+                lay.rho.copy_(before)
 
 
 def test_kappa_constrained(model):

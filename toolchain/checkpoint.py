@@ -11,13 +11,12 @@ a mismatch with one clear line naming the file.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from toolchain import __version__, safetensors_io
+from toolchain import __version__, safetensors_io, strict_json
 from toolchain.atomic import atomic_dir, sha256_file, write_json
 from toolchain.errors import InputError
 
@@ -53,14 +52,35 @@ def resolve(path: str | Path) -> Path:
     return p
 
 
+REQUIRED_OBJECTS = ("model_config", "schedule", "normalization", "features", "files")
+
+
 def read_meta(path: str | Path) -> dict:
+    """checkpoint.json, parsed strictly and checked against the schema every loader relies on:
+    kind, the configs as objects, a valid noise schedule, and `files` mapping each stem to
+    {file (a name in the checkpoint directory), sha256, tensors}."""
     p = resolve(path)
-    try:
-        meta = json.loads((p / "checkpoint.json").read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(p / "checkpoint.json", f"is not valid JSON ({e})") from None
+    where = p / "checkpoint.json"
+    meta = strict_json.load_file(where, "JSON")
     if not isinstance(meta, dict) or meta.get("checkpoint_version") != CHECKPOINT_VERSION:
-        raise InputError(p / "checkpoint.json", "unknown checkpoint version")
+        raise InputError(where, "unknown checkpoint version")
+    if not isinstance(meta.get("kind"), str):
+        raise InputError(where, "has no checkpoint `kind`")
+    for k in REQUIRED_OBJECTS:
+        if not isinstance(meta.get(k), dict):
+            raise InputError(where, f"`{k}` is missing or not an object")
+    from toolchain.diffusion.schedule import ScheduleConfig
+
+    try:
+        ScheduleConfig(**meta["schedule"])
+    except (TypeError, ValueError) as e:
+        raise InputError(where, f"`schedule` is not a valid noise schedule ({e})") from None
+    for stem, entry in meta["files"].items():
+        ok = (isinstance(entry, dict) and isinstance(entry.get("file"), str) and entry["file"] == Path(entry["file"]).name
+              and entry["file"] not in ("", ".", "..") and isinstance(entry.get("sha256"), str)
+              and isinstance(entry.get("tensors"), list) and all(isinstance(t, str) for t in entry["tensors"]))
+        if not ok:
+            raise InputError(where, f"`files.{stem}` is not {{file (a name in the checkpoint directory), sha256, tensors}}")
     return meta
 
 

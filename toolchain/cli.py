@@ -62,7 +62,7 @@ def cmd_data_synth(args) -> int:
                           foxglove_topics=not args.no_foxglove, paired_styles=not args.unpaired)
     except ValueError as e:
         raise InputError(None, str(e)) from None
-    m = synth(cfg, args.out, workers=args.workers, quiet=args.quiet)
+    m = synth(cfg, args.out, workers=args.workers, quiet=args.quiet, force=args.force)
     styles = {}
     for r in m["logs"]:
         styles.setdefault(r["style"], []).append(r["mean_speed"])
@@ -82,10 +82,10 @@ def cmd_data_build(args) -> int:
     try:
         fcfg = FeatureConfig(stride=args.stride, max_agents=args.max_agents, agent_range=args.agent_range)
         cfg = BuildConfig(features=fcfg, val_fraction=args.val_fraction, test_fraction=args.test_fraction,
-                          split_seed=args.split_seed)
+                          split_seed=args.split_seed, only_split=args.split)
     except ValueError as e:
         raise InputError(None, str(e)) from None
-    m = build(args.logs_dir, args.out, cfg, recover=args.recover, workers=args.workers, quiet=args.quiet)
+    m = build(args.logs_dir, args.out, cfg, recover=args.recover, workers=args.workers, quiet=args.quiet, force=args.force)
     lines = [f"built {args.out} from {len(m['sources'])} logs"]
     for split, info in m["splits"].items():
         per = ", ".join(f"{k} {v}" for k, v in info["per_style"].items())
@@ -164,6 +164,11 @@ def cmd_distill(args) -> int:
     sizes, tcfg, dcfg = load_distill_preset(args.preset, args.config)
     if args.steps is not None:
         tcfg = replace(tcfg, steps=args.steps)
+    if args.data is None:                        # the dataset the teacher's checkpoint records, verified by its content hash
+        from toolchain.checkpoint import read_meta, resolve
+        from toolchain.provenance import checkpoint_dataset
+
+        args.data = checkpoint_dataset(None, resolve(args.teacher), read_meta(args.teacher))
     s = distill(args.teacher, args.data, args.out, sizes, tcfg, dcfg, resume=args.resume, device=args.device,
                 quiet=args.quiet, cache_dir=args.cache)
     if int(os.environ.get("RANK", "0")) != 0:
@@ -171,16 +176,18 @@ def cmd_distill(args) -> int:
     report_path = args.out / "report.json"
     if args.report_scenes >= 0 and not (s["resumed_from"] >= s["steps"] and report_path.exists()):
         teacher, tmeta = load_model(args.teacher)
-        student, _ = load_model(args.out / "model")
+        student, smeta = load_model(args.out / "model")
         rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), args.data,
-                             scenes=args.report_scenes, teacher_ddpm=not args.no_ddpm, quiet=args.quiet)
+                             scenes=args.report_scenes, teacher_ddpm=not args.no_ddpm, quiet=args.quiet,
+                             timesteps=(smeta.get("deploy") or {}).get("timesteps"))
         rep["distill"] = {k: v for k, v in s.items() if k != "init_fresh"}
         write_json(report_path, rep)
         s["report"] = str(report_path)
         r = rep["ratios"]
         fid = rep.get("fidelity", {})
-        key = next((k for k in fid if k.startswith("student_ddim15_vs_teacher_ddpm")), "student_ddim15_vs_teacher_ddim15")
-        extra = (f"; student DDIM-15 vs teacher {key.rsplit('_', 1)[-1].upper()}: ADE {fid[key]['ade']} m, FDE {fid[key]['fde']} m"
+        key = next((k for k in fid if k.startswith("student_ddim") and "_vs_teacher_ddpm" in k),
+                   next((k for k in fid if k.startswith("student_ddim") and "_vs_teacher_ddim" in k), None))
+        extra = (f"; student DDIM-{len(rep['ddim_timesteps'])} vs teacher {key.rsplit('_', 1)[-1].upper()}: ADE {fid[key]['ade']} m, FDE {fid[key]['fde']} m"
                  if key in fid else "")
         s["summary"] = (f"{r['parameters']}x fewer parameters, {r['denoiser_step_flops']}x fewer FLOPs per denoising step" + extra)
     head = "already distilled" if s["resumed_from"] >= s["steps"] else f"distilled {s['steps']} steps in {s['wall_s']} s"
@@ -221,9 +228,10 @@ def cmd_export(args) -> int:
 
 # ---- profile / validate / gate ---------------------------------------------------------------------
 def cmd_profile_list(args) -> int:
-    from toolchain.latency.profiles import list_profiles, load_profile
+    from toolchain.latency.profiles import HOST, host_profile_path, list_profiles, load_profile
 
-    rows = [load_profile(n) for n in list_profiles()]
+    # the shipped targets, and the host once `sddt profile calibrate` has measured it
+    rows = [load_profile(n) for n in list_profiles() + ([HOST] if host_profile_path().is_file() else [])]
     obj = {"profiles": [p.to_dict() for p in rows]}
     lines = [f"{p.name:<22} {p.device}  {p.target}, {p.power_mode}: INT8 {p.get('compute', 'int8_tops_dense'):.4g} TOPS, "
              f"FP16 {p.get('compute', 'fp16_tflops_dense'):.4g} TFLOPS, FP32 {p.get('compute', 'fp32_tflops'):.4g} TFLOPS, "
@@ -247,9 +255,11 @@ def cmd_profile_show(args) -> int:
 
 def cmd_profile_calibrate(args) -> int:
     from toolchain.latency.host import calibrate_host, write_host_profile
-    from toolchain.latency.profiles import PROFILE_DIR
+    from toolchain.latency.profiles import host_profile_path
 
-    out = args.out or PROFILE_DIR / "host.toml"
+    out = args.out or host_profile_path()          # the user's cache, never the installed package
+    if out.is_dir():
+        raise InputError(out, "is a directory (--out names the profile file to write, e.g. host.toml)")
     m = calibrate_host()
     write_host_profile(out, m)
     _emit(args, dict(m, out=str(out)), f"measured this machine into {out}: FP32 {m['fp32_tflops'] * 1e3:.1f} GFLOPS, FP16 "
@@ -263,7 +273,7 @@ def cmd_validate(args) -> int:
 
     r = validate(args.artifact, args.teacher, args.data, args.profile, args.out, student_path=args.student, scenes=args.scenes,
                  runs=args.runs, closed_loop=not args.no_closed_loop, per_log=args.per_log, duration=args.duration,
-                 quiet=args.quiet, seed=args.seed)
+                 quiet=args.quiet, seed=args.seed, host_profile=args.host_profile)
     t = r["latency"]["target"]
     ol = r["fidelity"]["open_loop"]
     _emit(args, r, f"validated {args.artifact} in {r['wall_s']} s: ADE to the teacher {ol['ade_m']['median']} m (median of "
@@ -274,12 +284,20 @@ def cmd_validate(args) -> int:
 
 def cmd_gate(args) -> int:
     from toolchain.errors import EXIT_GATE_FAILED
-    from toolchain.gate import read_report, run_gates
+    from toolchain.gate import DEFAULT_GATES, check_outputs, read_report, run_gates
 
     if args.write_baseline is not None:
         from toolchain.atomic import write_json
 
-        write_json(args.write_baseline, read_report(args.report))
+        dest = args.write_baseline
+        check_outputs([dest], {"report": args.report, "baseline": args.baseline, "gates file": args.gates or DEFAULT_GATES})
+        if dest.exists() and not dest.is_file():
+            raise InputError(dest, "exists and is not a regular file (--write-baseline names the baseline file to write)")
+        rep = read_report(args.report)
+        try:
+            write_json(dest, rep)
+        except OSError as e:
+            raise InputError(dest, f"cannot be written ({e.strerror or e})") from None
         _emit(args, {"baseline": str(args.write_baseline)}, f"wrote baseline {args.write_baseline} from {args.report}")
         return EXIT_OK
     if args.out is None:
@@ -295,6 +313,8 @@ def cmd_gate(args) -> int:
 
 # ---- pipeline ----------------------------------------------------------------------------------------
 def cmd_pipeline(args) -> int:
+    from dataclasses import replace
+
     from toolchain.errors import EXIT_GATE_FAILED
     from toolchain.pipeline.config import load_pipeline_config
     from toolchain.pipeline.run import InternalStageError, Pipeline, summary_table
@@ -324,33 +344,74 @@ def cmd_pipeline(args) -> int:
 
 
 # ---- plan --------------------------------------------------------------------------------------------
+PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", "selection": "cost"}   # for --model
+
+
 def _planner_from_args(args, model, meta):
+    """A model's planner from --sampler/--steps/--candidates/--guidance/--selection (defaults
+    PLANNER_DEFAULTS, or beside an --artifact its manifest's settings; DDIM steps: a student's
+    deployment steps, else 15); a deployable's from its
+    manifest's planner section alone (_load_deployable has refused any differing option)."""
     from toolchain.diffusion.samplers import SamplerSpec
     from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.planning.guidance import GuidanceConfig
     from toolchain.planning.planner import Planner, PlannerConfig
     from toolchain.planning.selection import SelectionConfig
 
+    if meta.get("kind") == "sdd-deployable":
+        from quant.artifact import planner_config
+
+        cfg = planner_config(meta, "the artifact's manifest.json")
+        try:
+            schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
+        except (ValueError, TypeError) as e:
+            raise InputError(None, str(e)) from None
+        return Planner(model, schedule, cfg)
+    defaults = getattr(args, "planner_defaults", None) or PLANNER_DEFAULTS
+    opt = {k: (getattr(args, k, None) if getattr(args, k, None) is not None else v) for k, v in defaults.items() if k != "steps"}
     try:
-        steps = args.steps if args.steps is not None else (1000 if args.sampler == "ddpm" else 15)
-        cfg = PlannerConfig(num_candidates=args.candidates, sampler=SamplerSpec(args.sampler, steps),
-                            guidance=GuidanceConfig(mode=args.guidance), selection=SelectionConfig(mode=args.selection))
+        dep = meta.get("deploy") if isinstance(meta.get("deploy"), dict) else {}
+        ddim_default = defaults.get("steps") or (dep.get("steps") if isinstance(dep.get("steps"), int) else 15)
+        steps = args.steps if args.steps is not None else (1000 if opt["sampler"] == "ddpm" else ddim_default)
+        cfg = PlannerConfig(num_candidates=opt["candidates"], sampler=SamplerSpec(opt["sampler"], steps),
+                            guidance=GuidanceConfig(mode=opt["guidance"]), selection=SelectionConfig(mode=opt["selection"]))
         schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
     except (ValueError, TypeError) as e:
         raise InputError(None, str(e)) from None
     return Planner(model, schedule, cfg)
 
 
+def _artifact_defaults(args, artifacts) -> None:
+    """Beside a deployable, a --model plans with the deployable's manifest settings (K, DDIM steps,
+    guidance, selection) unless an option says otherwise, so the two are compared like for like."""
+    if artifacts:
+        from quant.artifact import planner_section, read_manifest
+
+        p = planner_section(read_manifest(artifacts[0]), Path(artifacts[0]) / "manifest.json")
+        args.planner_defaults = {k: p[k] for k in ("sampler", "steps", "candidates", "guidance", "selection")}
+
+
 def _load_deployable(args, path):
-    """The exported deployable as a planner model; it samples DDIM over its stored timesteps."""
-    from quant.artifact import load_artifact
+    """The exported deployable as a planner model. Its manifest's planner section is the one source
+    of the sampler (DDIM over its stored timesteps), K (the static shape of its programs), guidance
+    and selection: an option that asks for something else is refused (exit 2) naming the artifact
+    and the manifest's value; one that repeats the manifest's value is accepted."""
+    from quant.artifact import load_artifact, planner_section
 
     device = args.device or "cpu"
     kernel = args.int8_kernel or ("int" if device == "cpu" else "emulate")
     model, manifest = load_artifact(path, int8_kernel=kernel, fp16=args.fp16, device=device)
-    if args.sampler != "ddim" or args.steps not in (None, len(model.timesteps)):
-        raise InputError(path, f"the deployable samples DDIM over its {len(model.timesteps)} stored timesteps; "
-                               "drop --sampler/--steps")
+    p = planner_section(manifest, Path(path) / "manifest.json")
+    fixed = {"sampler": p["sampler"], "steps": p["steps"], "candidates": p["candidates"], "guidance": p["guidance"],
+             "selection": p["selection"]}
+    for key, value in fixed.items():
+        given = getattr(args, key, None)
+        if given is not None and given != value:
+            raise InputError(path, f"the deployable's manifest fixes --{key} {value} (planner section: "
+                                   + ("its programs are built for it" if key == "candidates" else
+                                      f"it samples DDIM over its {p['steps']} stored timesteps" if key in ("sampler", "steps")
+                                      else "it was calibrated for it") + "); "
+                                   f"drop --{key} {given}")
     return model, manifest
 
 
@@ -379,6 +440,7 @@ def cmd_viz(args) -> int:
     from toolchain.viz.run import viz
 
     planners, metas, info = {}, [], []
+    _artifact_defaults(args, [args.artifact] if args.artifact is not None else [])
     for path in [p for p in (args.model, args.student) if p is not None]:
         model, meta = load_model(path, device=args.device or "cpu")
         name = meta["kind"].replace("sdd-", "")
@@ -411,11 +473,15 @@ def cmd_evaluate(args) -> int:
     from toolchain.evaluation.baselines import ConstantVelocityPlanner, IDMPlanner, LogReplayPlanner, SDDPlannerAdapter
     from toolchain.evaluation.evaluate import evaluate, markdown
 
+    if args.out is not None and args.out.exists() and not args.out.is_dir():   # before the evaluation, not after it
+        raise InputError(args.out, "exists and is not a directory (--out names the directory evaluation.json and evaluation.md go to)")
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
     known = {"sdd", "idm", "cv", "replay"}
     bad = [n for n in names if n not in known]
     if bad or not names:
         raise InputError(None, f"unknown planners {bad} (choose from {', '.join(sorted(known))})")
+    data = _recorded_dataset(args.data, args.artifact, args.model)
+    _artifact_defaults(args, args.artifact)
     planners = {}
     note = ""
     for n in names:
@@ -438,11 +504,13 @@ def cmd_evaluate(args) -> int:
                 label = f"{who} {spec}"
                 if label in planners:
                     label = f"{who} {spec} ({Path(path).parent.name or Path(path).name})"
-                notes.append(f"{label}: {Path(path)}")
+                pc = planner.cfg
+                notes.append(f"{label}: {Path(path)} (K = {pc.num_candidates}, guidance {pc.guidance.mode}, selection "
+                             f"{pc.selection.mode}{', from its manifest' if meta['kind'] == 'sdd-deployable' else ''})")
                 planners[label] = SDDPlannerAdapter(planner)
-            note = (f"SDD planners: K = {args.candidates}, guidance {args.guidance}, selection {args.selection}"
-                    + ("" if args.kappa is None else f", kappa = {args.kappa}") + ("" if args.gamma is None else f", gamma = {args.gamma}")
-                    + "; " + "; ".join(notes))
+                planners[label].features = meta.get("features")  # evaluate refuses a dataset cut otherwise
+            note = ("SDD planners" + ("" if args.kappa is None else f", kappa = {args.kappa}")
+                    + ("" if args.gamma is None else f", gamma = {args.gamma}") + ": " + "; ".join(notes))
         elif n == "idm":
             planners["idm"] = IDMPlanner()
         elif n == "cv":
@@ -453,7 +521,7 @@ def cmd_evaluate(args) -> int:
         raise InputError(None, "--rrd and --render record closed-loop rollouts: use --mode closed")
     kept: list = []
     sink = None if not (args.rrd or args.render) else (lambda name, roll, rows: kept.extend((name, r) for r in roll))
-    res = evaluate(planners, args.data, args.split, mode=args.mode, style=args.style, duration=args.duration,
+    res = evaluate(planners, data, args.split, mode=args.mode, style=args.style, duration=args.duration,
                    reactive=args.reactive, seed=args.seed, logs_dir=args.logs, quiet=args.quiet,
                    record_dir=args.record, per_log=args.per_log, rollout_sink=sink)
     res["note"] = note
@@ -487,25 +555,41 @@ def cmd_evaluate(args) -> int:
     return EXIT_OK
 
 
+def _recorded_dataset(data, artifacts, models) -> Path:
+    """--data, else the dataset the first --artifact (its run record) or --model (its checkpoint)
+    records, verified against the recorded content hash."""
+    if data is not None:
+        return data
+    if artifacts:
+        from quant.artifact import artifact_dataset, read_manifest
+
+        return artifact_dataset(artifacts[0], read_manifest(artifacts[0]))
+    if models:
+        from toolchain.checkpoint import read_meta, resolve
+        from toolchain.provenance import checkpoint_dataset
+
+        return checkpoint_dataset(None, resolve(models[0]), read_meta(models[0]))
+    raise InputError(None, "--data is required when no --model or --artifact records its dataset")
+
+
 def _json_default(o):
     return None
 
 
 def _override_attention(model, kappa, gamma) -> None:
     """Inference-time overrides for the kappa / gamma sweeps (a trained model is not retrained)."""
-    import math
-
     import torch
 
-    from teacher.encoder import KAPPA_MIN
+    from teacher.encoder import rho_for_kappa
 
     for layer in model.encoder.agent_attn:
         if kappa is not None:
-            if not 0 < kappa <= 1:
-                raise InputError(None, "--kappa must be in (0, 1]")
-            u = (kappa - KAPPA_MIN) / (1 - KAPPA_MIN)
+            try:
+                rho = rho_for_kappa(kappa)
+            except ValueError as e:
+                raise InputError(None, f"--{e}") from None
             with torch.no_grad():
-                layer.rho.fill_(math.log(u / (1 - u)) if u < 1 else 20.0)
+                layer.rho.fill_(rho)
     for blk in model.encoder.st:
         if gamma is not None:
             blk.gamma = gamma
@@ -535,6 +619,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=_positive(int), default=None, help="processes (default: one per CPU)")
     s.add_argument("--unpaired", action="store_true", help="one random style per scene instead of all three")
     s.add_argument("--no-foxglove", action="store_true", help="omit the /tf, /ego/pose and /viz/* visualisation topics")
+    s.add_argument("--force", action="store_true",
+                   help="write into an --out directory that holds files an earlier synth did not write (those are left alone, "
+                        "except files named like a new log, which are overwritten)")
     common(s)
     s.set_defaults(func=cmd_data_synth)
 
@@ -550,7 +637,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--val-fraction", type=_fraction, default=0.1, help="share of scene groups for validation (default 0.1)")
     b.add_argument("--test-fraction", type=_fraction, default=0.1, help="share of scene groups for test (default 0.1)")
     b.add_argument("--split-seed", type=int, default=0, help="seed of the split assignment (default 0)")
+    b.add_argument("--split", choices=("test", "val"), default=None,
+                   help="put every log in this one split: an evaluation-only dataset (no train split, no normalization.json; "
+                        "models evaluated on it use their own normalisation)")
     b.add_argument("--workers", type=_positive(int), default=None, help="processes (default: one per CPU)")
+    b.add_argument("--force", action="store_true",
+                   help="write into an --out directory that holds other files (only the dataset's own files are replaced)")
     common(b)
     b.set_defaults(func=cmd_data_build)
 
@@ -585,7 +677,9 @@ def _add_evaluate(sub) -> None:
                    help="a trained model directory, teacher or student (planner 'sdd'); repeat to compare models side by side")
     e.add_argument("--artifact", type=Path, action="append", default=None,
                    help="a deployable artifact directory (sddt export), planner 'sdd'; repeatable, beside --model")
-    e.add_argument("--data", type=Path, required=True, help="the dataset directory (its manifest names the logs)")
+    e.add_argument("--data", type=Path, default=None,
+                   help="the dataset directory (its manifest names the logs; default: the one the first --artifact or "
+                        "--model records, verified by its content hash)")
     e.add_argument("--logs", type=Path, default=None, help="the logs directory, if not where the dataset was built from")
     e.add_argument("--split", default="test", choices=("train", "val", "test"))
     e.add_argument("--mode", choices=("closed", "open"), default="closed")
@@ -614,12 +708,16 @@ def _add_evaluate(sub) -> None:
 
 def _planner_args(p, sampler_note: str = "", guidance_note: str = "", selection_note: str = "") -> None:
     """The planner options `plan` and `evaluate` share (read by _planner_from_args)."""
-    p.add_argument("--sampler", choices=("ddpm", "ddim"), default="ddim", help="ddim (default) or ddpm (all 1000 steps)" + sampler_note)
-    p.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default 15)")
-    p.add_argument("--candidates", type=_positive(int), default=16, help="K candidates per call (default 16)")
-    p.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default="dynamic", help="guidance (default dynamic)" + guidance_note)
-    p.add_argument("--selection", choices=("cost", "base"), default="cost",
-                   help="cost-based selection or the first valid candidate" + selection_note)
+    # Defaults None: "not given" must be told apart, a deployable takes these from its manifest's
+    # planner section and refuses a differing value; a model gets PLANNER_DEFAULTS.
+    art = "; a deployable: its manifest's (a different value is refused)"
+    p.add_argument("--sampler", choices=("ddpm", "ddim"), default=None,
+                   help="ddim (default) or ddpm (all 1000 steps)" + sampler_note + art)
+    p.add_argument("--steps", type=_positive(int), default=None, help="DDIM steps (default: a student's deployment steps, else 15)" + art)
+    p.add_argument("--candidates", type=_positive(int), default=None, help="K candidates per call (default 16)" + art)
+    p.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default=None, help="guidance (default dynamic)" + guidance_note + art)
+    p.add_argument("--selection", choices=("cost", "base"), default=None,
+                   help="cost-based selection (default) or the first valid candidate" + selection_note + art)
 
 
 def _add_quantize(sub) -> None:
@@ -631,7 +729,8 @@ def _add_quantize(sub) -> None:
                                    "analysis moves the most sensitive layers to FP16 until the fidelity budget is met. "
                                    "Writes OUT/quant.json, OUT/quantized.safetensors and OUT/report.{json,md}.")
     q.add_argument("--student", type=Path, required=True, help="the student's model directory (distill's OUT/model)")
-    q.add_argument("--data", type=Path, required=True, help="the dataset the student was trained on")
+    q.add_argument("--data", type=Path, default=None,
+                   help="the dataset the student was trained on (default: the one its checkpoint records, verified by its content hash)")
     q.add_argument("--out", type=Path, required=True, help="output directory")
     q.add_argument("--config", type=Path, default=None, help="a TOML file with a [quantize] table (keys of QuantConfig)")
     q.add_argument("--calib-scenes", type=_positive(int), default=None, help="train scenes to calibrate on (default 128)")
@@ -667,8 +766,10 @@ def _add_validate(sub) -> None:
     ps.set_defaults(func=cmd_profile_show)
     pc = psub.add_parser("calibrate", help="measure this machine into the host profile",
                          description="Measure matmul throughput per dtype (FP32, FP16, INT8), memory bandwidth and per-op "
-                                     "dispatch cost into profiles/host.toml (or --out).")
-    pc.add_argument("--out", type=Path, default=None)
+                                     "dispatch cost into the host profile: $XDG_CACHE_HOME/sddt/host.toml (default "
+                                     "~/.cache/sddt/host.toml; the profile named `host`), or --out FILE.")
+    pc.add_argument("--out", type=Path, default=None,
+                    help="the profile file to write (default $XDG_CACHE_HOME/sddt/host.toml, i.e. ~/.cache/sddt/host.toml)")
     common(pc)
     pc.set_defaults(func=cmd_profile_calibrate)
 
@@ -678,9 +779,13 @@ def _add_validate(sub) -> None:
                                    "every target profile. Writes OUT/report.json and OUT/report.md for `sddt gate`.")
     v.add_argument("--artifact", type=Path, required=True, help="the deployable (sddt export)")
     v.add_argument("--teacher", type=Path, required=True, help="the teacher's model directory")
-    v.add_argument("--data", type=Path, default=DEFAULT_DATA / "dataset", help="the dataset (default data/default/dataset)")
+    v.add_argument("--data", type=Path, default=None,
+                   help="the dataset (default: the one the artifact's run.json records, verified by its content hash)")
     v.add_argument("--profile", default="orin-agx-64gb-maxn", help="the target profile the gates read (default orin-agx-64gb-maxn)")
     v.add_argument("--student", type=Path, default=None, help="also measure and predict the FP32 student on the host")
+    v.add_argument("--host-profile", default=None, metavar="FILE",
+                   help="the host profile to price the host with (a .toml, or `host`: the one `sddt profile calibrate` "
+                        "wrote); default: calibrate this machine into OUT/host.toml")
     v.add_argument("--out", type=Path, required=True, help="output directory")
     v.add_argument("--scenes", type=_positive(int), default=32, help="val scenes for the open-loop fidelity (default 32)")
     v.add_argument("--runs", type=_positive(int), default=20, help="timed planning calls per model on the host (default 20)")
@@ -773,9 +878,11 @@ def _add_viz(sub) -> None:
     v.set_defaults(func=cmd_viz)
 
 
-def _run_args(p, lands: str, presets_help: str, tables: str) -> None:
+def _run_args(p, lands: str, presets_help: str, tables: str, data_required: bool = True) -> None:
     """The options train-teacher and distill share."""
-    p.add_argument("--data", type=Path, required=True, help="dataset directory (sddt data build)")
+    p.add_argument("--data", type=Path, required=data_required, default=None,
+                   help="dataset directory (sddt data build)" + ("" if data_required else
+                                                                 "; default: the one the teacher's checkpoint records"))
     p.add_argument("--out", type=Path, required=True, help=f"run directory; {lands} lands in OUT/model")
     p.add_argument("--preset", choices=("smoke", "default", "paper"), default="default", help=presets_help)
     p.add_argument("--config", type=Path, default=None, help=f"a TOML file with {tables} tables instead of a preset")
@@ -807,7 +914,7 @@ def _add_distill(sub) -> None:
                                    "checkpoints. Writes OUT/model and OUT/report.json (parameters, FLOPs, fidelity).")
     d.add_argument("--teacher", type=Path, required=True, help="the teacher's model directory (train-teacher's OUT/model)")
     _run_args(d, "the student", "smoke: seconds, for tests; default: for the default teacher on 2 CPU cores; "
-                                "paper: for the paper-size teacher", "[student], [train] and [distill]")
+                                "paper: for the paper-size teacher", "[student], [train] and [distill]", data_required=False)
     d.add_argument("--cache", type=Path, default=None, help="directory of cached teacher targets (default OUT/cache)")
     d.add_argument("--report-scenes", type=int, default=64, help="val scenes for the fidelity report (-1: no report)")
     d.add_argument("--no-ddpm", action="store_true", help="fidelity against the teacher's DDIM-15 only (skip DDPM-1000)")

@@ -23,5 +23,10 @@ class InputError(Exception):
         self.message = message
         super().__init__(self.line())
 
+    def __reduce__(self):
+        # Pickle by the constructor's arguments: the default (self.args == (line,)) cannot be
+        # unpickled, which turned every bad log in a `data build` worker into BrokenProcessPool.
+        return (type(self), (self.path, self.message))
+
     def line(self) -> str:
         return f"{self.path}: {self.message}" if self.path else self.message

@@ -6,20 +6,60 @@ gate a test case). Fail closed: a missing, null or NaN metric fails its gate.
     [[regression]]  metric, better = "lower" | "higher", tolerance (relative), absolute (optional
                     slack in the metric's unit); the current value may be worse than the baseline's
                     by at most max(tolerance x |baseline|, absolute)
+
+Both take an optional `range = [lo, hi]`: the metric's physical range. Without one it is inferred
+from the metric's name (`physical_range`): latencies (ms), distances (m), sizes (bytes), step and
+scene counts >= 0; rates, shares and fractions in [0, 1]; the evaluation's scores (pdms, nc, dac,
+ttc, comfort, ep, sm_pdms; x 100) in [0, 100]; a metric under `delta` in [-(hi - lo), hi - lo].
+A report value outside its range is bad input (the report is damaged or foreign), not a pass.
+
+Everything else that is not what a gate can check is bad input too (`InputError`, exit 2): a gates
+file that defines nothing to check, a bound that is not a finite number, `equals` that is not a
+boolean, a boolean where a number is bounded (or the reverse), a report that is not strict JSON
+(duplicate keys, NaN, huge integers, deep nesting; see strict_json), and an output that would
+replace one of the inputs.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import tomllib
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
 
 from toolchain.atomic import atomic_file, write_json
 from toolchain.errors import InputError
+from toolchain.strict_json import load_file as _load_json
 
 DEFAULT_GATES = Path(__file__).resolve().parent / "gates" / "default.toml"
+
+
+GATE_KEYS = {"name", "metric", "max", "min", "equals", "range"}
+REGRESSION_KEYS = {"metric", "better", "tolerance", "absolute", "range"}
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_range(path: Path, what: str, r) -> tuple[float, float] | None:
+    if r is None:
+        return None
+    if not (isinstance(r, list) and len(r) == 2 and all(_is_num(x) and not math.isnan(x) for x in r) and r[0] < r[1]):
+        raise InputError(path, f"{what}: range must be [lo, hi], two numbers with lo < hi (got {r!r})")
+    return float(r[0]), float(r[1])
+
+
+def _entries(path: Path, doc: dict, table: str) -> list[dict]:
+    entries = doc.get(table, [])
+    if not isinstance(entries, list):
+        raise InputError(path, f"`{table}` must be an array of tables ([[{table}]] entries), not a {type(entries).__name__}")
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise InputError(path, f"{table} entry {i + 1} is {e!r}, not a table ([[{table}]] with its keys)")
+    return entries
 
 
 def load_gates(path: str | Path | None = None) -> dict:
@@ -31,16 +71,91 @@ def load_gates(path: str | Path | None = None) -> dict:
     extra = set(doc) - {"gate", "regression"}
     if extra:
         raise InputError(path, f"unknown tables {sorted(extra)} (expected [[gate]] and [[regression]])")
-    for g in doc.get("gate", []):
+    gates, regressions = _entries(path, doc, "gate"), _entries(path, doc, "regression")
+    if not gates and not regressions:
+        raise InputError(path, "defines no [[gate]] and no [[regression]]: nothing to check (an empty gates file would pass anything)")
+    names = set()
+    for g in gates:
         bounds = [k for k in ("max", "min", "equals") if k in g]
-        if not isinstance(g.get("name"), str) or not isinstance(g.get("metric"), str) or len(bounds) != 1 \
-                or set(g) - {"name", "metric", "max", "min", "equals"}:
-            raise InputError(path, f"gate {g!r} needs name, metric and exactly one of max / min / equals")
-    for r in doc.get("regression", []):
-        if not isinstance(r.get("metric"), str) or r.get("better") not in ("lower", "higher") \
-                or set(r) - {"metric", "better", "tolerance", "absolute"}:
-            raise InputError(path, f"regression {r!r} needs metric, better = lower|higher, tolerance")
-    return {"gate": doc.get("gate", []), "regression": doc.get("regression", []), "path": str(path)}
+        if not isinstance(g.get("name"), str) or not g["name"] or not isinstance(g.get("metric"), str) or not g["metric"] \
+                or len(bounds) != 1 or set(g) - GATE_KEYS:
+            raise InputError(path, f"gate {g!r} needs name, metric and exactly one of max / min / equals (and optionally range)")
+        what = f"gate {g['name']!r}"
+        if g["name"] in names:
+            raise InputError(path, f"{what} is defined twice")
+        names.add(g["name"])
+        thr = g[bounds[0]]
+        if bounds[0] == "equals":
+            if not isinstance(thr, bool):
+                raise InputError(path, f"{what}: equals must be true or false (a boolean metric), not {thr!r}")
+            if "range" in g:
+                raise InputError(path, f"{what}: a boolean gate (equals) has no range")
+        elif not (_is_num(thr) and math.isfinite(thr)):
+            raise InputError(path, f"{what}: {bounds[0]} must be a finite number, not {thr!r}")
+        _check_range(path, what, g.get("range"))
+    for r in regressions:
+        if not isinstance(r.get("metric"), str) or not r["metric"] or r.get("better") not in ("lower", "higher") \
+                or set(r) - REGRESSION_KEYS:
+            raise InputError(path, f"regression {r!r} needs metric, better = lower|higher, tolerance (and optionally absolute, range)")
+        what = f"regression {r['metric']!r}"
+        for k in ("tolerance", "absolute"):
+            if k in r and not (_is_num(r[k]) and math.isfinite(r[k]) and r[k] >= 0):
+                raise InputError(path, f"{what}: {k} must be a finite number >= 0, not {r[k]!r}")
+        _check_range(path, what, r.get("range"))
+    return {"gate": gates, "regression": regressions, "path": str(path)}
+
+
+# ---- physical ranges -----------------------------------------------------------------------------
+INF = math.inf
+STATISTICS = {"median", "mean", "p50", "p90", "p99", "min", "max"}          # a statistic has its quantity's range
+SCORES_X100 = {"pdms", "sm_pdms", "nc", "dac", "ttc", "comfort", "ep", "ttc_style", "comfort_style", "ep_style"}
+NON_NEGATIVE_SUFFIXES = ("_ms", "_m", "_s", "_bytes", "_steps", "_count", "speed", "scenes", "scenarios", "candidates")
+
+
+def physical_range(metric: str) -> tuple[float, float] | None:
+    """The range a metric's value can physically take, inferred from its dotted name (None: unknown)."""
+    parts = metric.split(".")
+    leaf = parts[-1]
+    if leaf in STATISTICS and len(parts) > 1:
+        leaf = parts[-2]
+    if any("error" in p for p in parts):                  # relative errors of the latency models: signed
+        return None
+    if leaf in SCORES_X100:
+        r = (0.0, 100.0)
+    elif leaf.endswith(("rate", "share", "fraction")):
+        r = (0.0, 1.0)
+    elif leaf in ("ms", "bytes", "ade", "fde") or leaf.endswith(NON_NEGATIVE_SUFFIXES) or parts[0] == "latency":
+        r = (0.0, INF)
+    else:
+        return None
+    if "delta" in parts[:-1]:
+        span = r[1] - r[0]
+        r = (-span, span)
+    return r
+
+
+def _range_of(entry: dict) -> tuple[float, float] | None:
+    r = entry.get("range")
+    return (float(r[0]), float(r[1])) if r is not None else physical_range(entry["metric"])
+
+
+def _value(doc: dict, metric: str, where, rng, boolean: bool, what: str):
+    """The metric's value: None when missing, null or not finite (fails closed); anything that is
+    not a value this gate can check, or a number outside its physical range, is bad input."""
+    v = lookup(doc, metric)
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return None
+    if boolean:
+        if not isinstance(v, bool):
+            raise InputError(where, f"{metric} is {v!r}, not true or false as {what} (equals) needs")
+        return v
+    if isinstance(v, bool):
+        raise InputError(where, f"{metric} is {json.dumps(v)}, a boolean, but {what} bounds a number")
+    if not _is_num(v):
+        raise InputError(where, f"{metric} is a {type(v).__name__} ({json.dumps(v, default=str)[:40]}), not a number")
+    if rng is not None and not rng[0] <= v <= rng[1]:
+        raise InputError(where, f"{metric} = {v!r} is outside its physical range [{rng[0]:g}, {rng[1]:g}] ({what})")
+    return v
 
 
 def lookup(report: dict, dotted: str):
@@ -53,26 +168,17 @@ def lookup(report: dict, dotted: str):
     return cur
 
 
-def _number(v):
-    if isinstance(v, bool):
-        return v
-    if isinstance(v, (int, float)) and math.isfinite(v):
-        return v
-    return None
-
-
-def evaluate_gates(report: dict, gates: dict, baseline: dict | None = None) -> list[dict]:
+def evaluate_gates(report: dict, gates: dict, baseline: dict | None = None,
+                   report_where: str | Path = "report", baseline_where: str | Path = "baseline") -> list[dict]:
     results = []
     for g in gates["gate"]:
-        v = _number(lookup(report, g["metric"]))
         kind = next(k for k in ("max", "min", "equals") if k in g)
         thr = g[kind]
+        v = _value(report, g["metric"], report_where, _range_of(g), kind == "equals", f"gate {g['name']!r}")
         if v is None:
             ok, margin, why = False, None, "metric missing, null or not finite"
         elif kind == "equals":
-            ok, margin, why = v == thr, None, "" if v == thr else f"{v!r} != {thr!r}"
-        elif isinstance(v, bool):
-            ok, margin, why = False, None, "boolean metric needs an `equals` bound"
+            ok, margin, why = v is thr, None, "" if v is thr else f"{json.dumps(v)} != {json.dumps(thr)}"
         else:
             margin = (thr - v) if kind == "max" else (v - thr)
             ok = margin >= 0
@@ -81,9 +187,11 @@ def evaluate_gates(report: dict, gates: dict, baseline: dict | None = None) -> l
                         "margin": None if margin is None else round(margin, 6), "passed": bool(ok), "reason": why})
     if baseline is not None:
         for r in gates["regression"]:
-            v, b = _number(lookup(report, r["metric"])), _number(lookup(baseline, r["metric"]))
+            rng, what = _range_of(r), f"regression {r['metric']!r}"
+            v = _value(report, r["metric"], report_where, rng, False, what)
+            b = _value(baseline, r["metric"], baseline_where, rng, False, what)
             slack = None
-            if v is None or b is None or isinstance(v, bool) or isinstance(b, bool):
+            if v is None or b is None:
                 ok, margin, why = False, None, "metric missing, null or not finite in the report or the baseline"
             else:
                 slack = max(float(r.get("tolerance", 0.0)) * abs(b), float(r.get("absolute", 0.0)))
@@ -123,9 +231,41 @@ def markdown(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_gate_outputs(out: str | Path, results: list[dict], meta: dict) -> dict:
+OUTPUT_FILES = ("gates.json", "gates.md", "junit.xml")
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name the same file (hard and symbolic links included)."""
+    a, b = Path(a), Path(b)
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def check_outputs(outputs: list[str | Path], inputs: dict[str, str | Path | None]) -> None:
+    """Refuse (bad input) an output that would replace one of the inputs."""
+    for o in outputs:
+        for label, i in inputs.items():
+            if i is not None and same_file(o, i):
+                raise InputError(o, f"is the {label} this command reads; writing it would replace its input (choose another path)")
+
+
+def check_out_dir(out: str | Path) -> Path:
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a directory (--out names the directory gates.json, gates.md and junit.xml go to)")
+    return out
+
+
+def write_gate_outputs(out: str | Path, results: list[dict], meta: dict) -> dict:
+    out = check_out_dir(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out, f"cannot create the output directory ({e.strerror or e})") from None
     obj = dict(meta, passed=all(r["passed"] for r in results), failed=[r["name"] for r in results if not r["passed"]],
                gates=results)
     write_json(out / "gates.json", obj)
@@ -139,23 +279,32 @@ def write_gate_outputs(out: str | Path, results: list[dict], meta: dict) -> dict
 def run_gates(report_path: str | Path, out: str | Path, gates_path: str | Path | None = None,
               baseline_path: str | Path | None = None) -> dict:
     """Read the report (and baseline), evaluate the gates file, write gates.json / gates.md /
-    junit.xml into `out`; returns the gates.json object (with `gates`: every result)."""
+    junit.xml into `out`; returns the gates.json object (with `gates`: every result). Inputs are
+    checked before anything is written, and no output may replace an input."""
+    out = check_out_dir(out)
+    gates_file = Path(gates_path) if gates_path is not None else DEFAULT_GATES
+    check_outputs([out / n for n in OUTPUT_FILES], {"report": report_path, "baseline": baseline_path, "gates file": gates_file})
     report = read_report(report_path)
-    gates = load_gates(gates_path)
+    gates = load_gates(gates_file)
+    if not gates["gate"] and baseline_path is None:
+        raise InputError(gates_file, "has only [[regression]] checks and no --baseline was given: nothing to check")
     baseline = read_report(baseline_path) if baseline_path is not None else None
-    results = evaluate_gates(report, gates, baseline)
+    results = evaluate_gates(report, gates, baseline, report_where=report_path,
+                             baseline_where=baseline_path if baseline_path is not None else "baseline")
     return write_gate_outputs(out, results, {"report": str(report_path), "gates_file": gates["path"],
                                              "baseline": None if baseline_path is None else str(baseline_path)})
 
 
 def read_report(path: str | Path) -> dict:
+    """A `sddt validate` report, parsed strictly (strict_json: duplicate keys, NaN, huge integers
+    and deep nesting are refused)."""
     path = Path(path)
     try:
-        rep = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "no such report") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(path, f"is not a JSON report ({e})") from None
+        rep = _load_json(path, "JSON")
+    except InputError as e:
+        if e.message == "no such file":
+            raise InputError(path, "no such report") from None
+        raise InputError(path, e.message.replace("is not valid JSON", "is not a JSON report", 1)) from None
     if not isinstance(rep, dict) or rep.get("kind") != "sdd-validate-report":
         raise InputError(path, "is not a `sddt validate` report")
     return rep

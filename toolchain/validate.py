@@ -3,10 +3,10 @@ measured on the real execution path, host predicted by the latency model, target
 one report that `sddt gate` reads.
 
 Fidelity: the selected plan of the deployable (its stored DDIM-15, INT8 / FP16) against the
-teacher's (DDIM-15, same noise, K = 16, dynamic guidance) on val scenes, ADE / FDE; closed loop on
+teacher's (same DDIM steps, same noise, the manifest's K, guidance and selection) on val scenes, ADE / FDE; closed loop on
 the test split, the evaluation's metrics side by side with their deltas (deployable - teacher);
 the style ordering of mean speed (aggressive > normal > conservative) in the deployable's rollouts.
-Latency: per Table VI stage, one scene, K = 16. Host: measured p50 / p90 / p99 on the real path
+Latency: per Table VI stage, one scene, the manifest's K. Host: measured p50 / p90 / p99 on the real path
 (integer kernels; FP16 layers in FP32, see the quantization section), one thread, as thread CPU
 time and wall time, and predicted from a trace of that same path by the op-replay host model and
 by the roofline on the `host` profile, with the errors per stage, for the deployable, the
@@ -26,10 +26,10 @@ from toolchain.atomic import atomic_file, finite, write_json
 from toolchain.errors import InputError
 import torch
 
-from toolchain.latency.host import calibrate_host, host_threads, measure_stages, write_host_profile
+from toolchain.latency.host import host_threads, load_host_profile, measure_stages, validate_host_profile
 from toolchain.latency.model import price, tracing
 from toolchain.latency.replay import price_replay
-from toolchain.latency.profiles import PROFILE_DIR, list_profiles, load_profile
+from toolchain.latency.profiles import list_profiles, load_profile
 
 TABLE_VI = {"input": 4.5, "encoder": 14.0, "denoise": 66.5, "selection": 8.0, "total": 93.0}
 
@@ -87,31 +87,53 @@ def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
 
 def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, out: Path, student_path: Path | None = None,
              scenes: int = 32, runs: int = 20, closed_loop: bool = True, per_log: int = 2, duration: float = 15.0,
-             quiet: bool = False, seed: int = 0) -> dict:
-    from quant.artifact import load_artifact
+             quiet: bool = False, seed: int = 0, host_profile: str | Path | None = None) -> dict:
+    from quant.artifact import artifact_dataset, load_artifact, planner_config
     from quant.calibrate import ade_fde, plan_scenes
     from teacher.train import load_model
     from toolchain.dataset.loader import DriveDataset
-    from toolchain.diffusion.samplers import SamplerSpec
     from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
-    from toolchain.planning.planner import Planner, PlannerConfig
+    from toolchain.planning.planner import Planner
 
     t0 = time.perf_counter()
     load_profile(profile)                              # an unknown target is bad input before any work
+    if host_profile is not None:
+        load_host_profile(host_profile)                # so is a missing or damaged --host-profile
+    if Path(out).exists() and not Path(out).is_dir():  # every input checked before the work (minutes of it)
+        raise InputError(out, "exists and is not a directory (--out names the report directory)")
+    if data_dir is not None:
+        from toolchain.dataset.loader import read_manifest
+
+        dm = read_manifest(data_dir)
+        if dm["splits"]["val"]["samples"] == 0:
+            raise InputError(data_dir, "the val split is empty: validate needs val scenes for the open-loop fidelity")
+        if closed_loop and not any(s.get("split") == "test" for s in dm["sources"]):
+            raise InputError(data_dir, "the test split has no logs: the closed loop needs them (or --no-closed-loop)")
+    if student_path is not None:
+        load_model(student_path, kinds=("sdd-student",))
     deploy, manifest = load_artifact(artifact, int8_kernel="int", fp16="emulate")
     deploy.state.count_calls = False
     teacher, tmeta = load_model(teacher_path, kinds=("sdd-teacher",))
     if tmeta["normalization"] != manifest["normalization"]:
         raise InputError(teacher_path, "the teacher's normalisation statistics differ from the artifact's: not its teacher")
+    if data_dir is None:                               # the dataset the artifact records, verified by its content hash
+        from toolchain.dataset.loader import read_manifest
+
+        data_dir = artifact_dataset(artifact, manifest)
+        dm = read_manifest(data_dir)
+        if dm["splits"]["val"]["samples"] == 0 or (closed_loop and dm["splits"]["test"]["samples"] == 0):
+            raise InputError(data_dir, "the val or test split is empty: validate needs val scenes (and test scenes for the closed loop)")
     schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
-    K = 16
-    pcfg = PlannerConfig(num_candidates=K, sampler=SamplerSpec("ddim", len(deploy.timesteps)))
+    # K, sampler, guidance and selection: the manifest's planner section (K is the programs' static shape)
+    pcfg = planner_config(manifest, Path(artifact) / "manifest.json")
+    K = pcfg.num_candidates
     val = DriveDataset(data_dir, "val")
     idx = np.unique(np.linspace(0, len(val) - 1, min(scenes, len(val))).astype(np.int64))
     tplans = plan_scenes(teacher, schedule, pcfg, val, idx, 16, seed)
     dplans = plan_scenes(deploy, schedule, pcfg, val, idx, 16, seed)
     ade, fde = ade_fde(dplans, tplans)
     fidelity = {"open_loop": {"scenes": int(len(idx)), "split": "val", "teacher_sampler": f"DDIM-{len(deploy.timesteps)}",
+                              "candidates": K, "guidance": pcfg.guidance.mode, "selection": pcfg.selection.mode,
                               "ade_m": _summ(ade), "fde_m": _summ(fde)}}
     out = Path(out)
     figures = _open_loop_figures(out, val, idx, tplans, dplans, ade, fde)
@@ -136,10 +158,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         ok = all(v is not None for v in speeds.values())
         fidelity["style_ordering_holds"] = bool(ok and speeds["aggressive"] > speeds["normal"] > speeds["conservative"])
     # latency
-    host_path = PROFILE_DIR / "host.toml"
-    if not host_path.exists():
-        write_host_profile(host_path, calibrate_host())
-    host = load_profile("host")
+    host = validate_host_profile(host_profile, out)     # --host-profile, else calibrated into OUT/host.toml
     batch = val.gather(idx[:1])
     deploy_rt, _ = load_artifact(artifact, int8_kernel="int", fp16="fp32")
     deploy_rt.state.count_calls = False
@@ -157,8 +176,10 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     latency["paper_table_vi_ms"] = TABLE_VI
     report = {"kind": "sdd-validate-report", "artifact": {"path": str(artifact), "manifest_sha256": manifest["manifest_sha256"],
                                                          "weights_bytes": manifest["files"]["weights.safetensors"]["bytes"],
-                                                         "ddim_steps": len(deploy.timesteps), "timesteps": deploy.timesteps},
-              "teacher": str(teacher_path), "profile": profile, "fidelity": fidelity, "latency": latency,
+                                                         "ddim_steps": len(deploy.timesteps), "timesteps": deploy.timesteps,
+                                                         "planner": {"candidates": K, "guidance": pcfg.guidance.mode,
+                                                                     "selection": pcfg.selection.mode}},
+              "teacher": str(teacher_path), "data": str(data_dir), "profile": profile, "fidelity": fidelity, "latency": latency,
               "figures": figures, "wall_s": round(time.perf_counter() - t0, 1)}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "report.json", finite(report))
@@ -227,7 +248,7 @@ def report_markdown(r: dict) -> str:
             what = (f"val scene {fg['scene']}, ADE {fg['ade_m']} m" if fg["kind"] == "open_loop_worst"
                     else f"{fg['scenario']}, PDMS {fg['pdms_teacher']} -> {fg['pdms_deployable']}")
             lines += [f"![{what}]({fg['file']})", ""]
-    lines += ["Per-stage latency (ms), one scene, K = 16:", "", "| stage | paper Table VI (AGX Orin) | "
+    lines += [f"Per-stage latency (ms), one scene, K = {lat.get('candidates', 16)}:", "", "| stage | paper Table VI (AGX Orin) | "
               + " | ".join(f"{n} (eager / graphs)" for n in lat["targets"]) + " |", "|---|---:|" + "---:|" * len(lat["targets"])]
     for s in ("input", "encoder", "denoise", "selection"):
         lines.append(f"| {s} | {TABLE_VI[s]} | " + " | ".join(f"{t['stages'].get(s, {}).get('ms', 0):.2f} / {t['cuda_graphs_stages'].get(s, 0):.2f}"

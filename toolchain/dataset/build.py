@@ -9,14 +9,23 @@ Output (written under a temporary name and swapped in only when complete):
 
 Splits are made by scene group (the logs of one scene, e.g. its three style variants, stay
 together; a log without a scene group is its own group), never by frame, stratified by scene
-kind, deterministic for the split seed.
+kind, deterministic for the split seed. `only_split="test"` (or "val") puts every log in that one
+split: an evaluation-only dataset, with empty train / val splits and no normalization.json (the
+models evaluated on it normalise with the statistics of their own training data).
+
+An existing DIR is replaced only when it is empty or holds nothing but a dataset this command
+wrote (its manifest.json and the files a build writes); anything else is refused, and with
+`force=True` the dataset's files are written into DIR beside the others, which are left alone.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import multiprocessing as mp
 import os
+import shutil
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,10 +39,12 @@ from toolchain.errors import InputError
 from toolchain.logformat.reader import read_log
 from toolchain.logformat.topics import STYLES
 from toolchain.progress import Progress
-from toolchain import safetensors_io
+from toolchain import safetensors_io, strict_json
 
 DATASET_VERSION = "1"
 SPLITS = ("train", "val", "test")
+# What a build writes into its directory (and so may replace).
+OWN_ENTRIES = ("manifest.json", "normalization.json") + SPLITS
 # Channels normalised (mean/std over valid entries); the rest are masks, labels and indices.
 NORMALIZED = {
     "ego_hist": "ego_hist_mask",
@@ -52,16 +63,21 @@ class BuildConfig:
     test_fraction: float = 0.1
     split_seed: int = 0
     shard_size: int = 2048
+    only_split: str | None = None  # "test" or "val": every log goes there (an evaluation-only dataset)
 
     def __post_init__(self):
         if not (0 <= self.val_fraction < 1 and 0 <= self.test_fraction < 1 and self.val_fraction + self.test_fraction < 1):
             raise ValueError("val and test fractions must be in [0, 1) and leave room for train")
         if self.shard_size < 1:
             raise ValueError("shard_size must be positive")
+        if self.only_split not in (None, "test", "val"):
+            raise ValueError(f"only_split must be 'test' or 'val' (an evaluation-only dataset), not {self.only_split!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["features"] = self.features.to_dict()
+        if d["only_split"] is None:
+            del d["only_split"]  # manifests of ordinary builds stay as they were
         return d
 
 
@@ -86,6 +102,8 @@ def _log_samples(args) -> dict:
 
 def assign_splits(groups: dict[str, str], cfg: BuildConfig) -> dict[str, str]:
     """group -> split, stratified by kind, by a seeded hash order."""
+    if cfg.only_split is not None:
+        return {g: cfg.only_split for g in groups}
     by_kind: dict[str, list[str]] = {}
     for g, kind in groups.items():
         by_kind.setdefault(kind, []).append(g)
@@ -144,8 +162,60 @@ def trajectory_pca(fut: np.ndarray, floor: float = 1e-3) -> dict:
             "std": np.round(np.maximum(np.sqrt(np.maximum(vals, 0.0)), floor), 6).tolist()}
 
 
+def _is_own_dataset(out: Path) -> bool:
+    """`out` holds only a dataset written by `build` (recognised by its manifest.json)."""
+    try:
+        m = strict_json.load_file(out / "manifest.json")
+    except InputError:
+        return False
+    if not (isinstance(m, dict) and m.get("dataset_version") == DATASET_VERSION and isinstance(m.get("splits"), dict)
+            and isinstance(m.get("sources"), list)):
+        return False
+    return all(p.name in OWN_ENTRIES or p.name.startswith(".") for p in out.iterdir())
+
+
+def check_output_dir(out: Path, force: bool = False) -> bool:
+    """Whether `out` may be replaced whole (absent, empty, or our own dataset); False with `force`
+    when it holds other things (the dataset is then written beside them). Else InputError."""
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a directory")
+    if not out.is_dir():
+        return True
+    entries = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+    if not entries or _is_own_dataset(out):
+        return True
+    if force:
+        return False
+    raise InputError(out, f"is not empty and not a dataset written by `sddt data build` (contains {sorted(entries)[:3]}); "
+                          "choose another --out, or pass --force to write the dataset beside those files (they are left alone)")
+
+
+@contextlib.contextmanager
+def _write_beside(out: Path):
+    """Like atomic_dir, but into an existing directory holding other files: the dataset is built
+    under a temporary name inside it, then each of OWN_ENTRIES is swapped in; nothing else is touched."""
+    tmp = Path(tempfile.mkdtemp(prefix=".sddt-build.", suffix=".partial", dir=out))
+    try:
+        yield tmp
+        old = out / "manifest.json"
+        if old.exists():  # the old dataset stops being one first, so a crash mid-swap is not mistaken for complete
+            old.unlink()
+        for name in OWN_ENTRIES[::-1]:  # manifest.json last
+            src, dst = tmp / name, out / name
+            if dst.is_dir() and not dst.is_symlink():
+                gone = out / f".{name}.old-{os.getpid()}"
+                os.replace(dst, gone)
+                shutil.rmtree(gone, ignore_errors=True)
+            elif dst.exists() or dst.is_symlink():
+                dst.unlink()
+            if src.exists():
+                os.replace(src, dst)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = None, recover: bool = False,
-          workers: int | None = None, quiet: bool = False) -> dict:
+          workers: int | None = None, quiet: bool = False, force: bool = False) -> dict:
     cfg = cfg or BuildConfig()
     logs_dir, out = Path(logs_dir), Path(out_dir)
     if not logs_dir.is_dir():
@@ -155,6 +225,7 @@ def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = N
         raise InputError(logs_dir, "contains no .mcap drive logs")
     if is_within(out, logs_dir) or is_within(logs_dir, out):
         raise InputError(out, f"output must not be inside the input directory {logs_dir} (or contain it): inputs are never overwritten")
+    replace_whole = check_output_dir(out, force)
     workers = workers or min(os.cpu_count() or 1, 8)
     jobs = [(str(p), i, cfg.features, recover) for i, p in enumerate(files)]
     results = []
@@ -179,13 +250,19 @@ def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = N
         parts = [r["samples"] for r in by_split[split] if r["samples"] is not None]
         merged[split] = {k: (np.concatenate([p[k] for p in parts]) if parts else np.zeros((0,) + v.shape, v.dtype))
                          for k, v in template.items()}
-    if len(merged["train"]["style"]) == 0:
+    if cfg.only_split is not None:
+        if len(merged[cfg.only_split]["style"]) == 0:
+            raise InputError(logs_dir, f"the {cfg.only_split} split has no samples (logs shorter than the "
+                                       f"{cfg.features.history / 10:g} s of history plus {cfg.features.future / 10:g} s of future a sample needs?)")
+    elif len(merged["train"]["style"]) == 0:
         if not by_split["train"]:
             raise InputError(logs_dir, f"no scene group went to the train split ({len(groups)} group(s)); "
-                                       "use more logs or lower --val-fraction / --test-fraction")
+                                       "use more logs or lower --val-fraction / --test-fraction "
+                                       "(or --split test for an evaluation-only dataset)")
         raise InputError(logs_dir, "the train split has no samples (logs shorter than the "
                                    f"{cfg.features.history / 10:g} s of history plus {cfg.features.future / 10:g} s of future a sample needs?)")
-    norm = _normalization(merged["train"])
+    # An evaluation-only dataset has no train split to compute statistics from (none are recorded).
+    norm = None if cfg.only_split is not None else _normalization(merged["train"])
     manifest: dict = {
         "dataset_version": DATASET_VERSION,
         "toolchain_version": __version__,
@@ -199,7 +276,7 @@ def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = N
         "agents_truncated_samples": int(sum(r["agents_truncated"] for r in results)),
         "warnings": sorted({w for r in results for w in r["warnings"]}),
     }
-    with atomic_dir(out) as tmp:
+    with (atomic_dir(out) if replace_whole else _write_beside(out)) as tmp:
         for split in SPLITS:
             data = merged[split]
             n = len(data["style"])
@@ -215,8 +292,12 @@ def build(logs_dir: str | Path, out_dir: str | Path, cfg: BuildConfig | None = N
                 "samples": int(n), "logs": len(by_split[split]),
                 "per_style": {s: int(c) for s, c in zip(STYLES, counts)}, "shards": shards,
             }
-        write_json(tmp / "normalization.json", norm)
-        manifest["normalization_sha256"] = sha256_file(tmp / "normalization.json")
+        if norm is not None:
+            write_json(tmp / "normalization.json", norm)
+            manifest["normalization_sha256"] = sha256_file(tmp / "normalization.json")
+        else:
+            manifest["normalization_sha256"] = None
+            manifest["evaluation_only"] = True
         write_json(tmp / "manifest.json", manifest)
     manifest["recovered"] = [{"file": Path(r["path"]).name, "summary": r["recovery_summary"]} for r in results if r["recovery_summary"]]
     return manifest

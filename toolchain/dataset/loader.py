@@ -18,21 +18,58 @@ import torch
 from toolchain.atomic import sha256_file
 from toolchain.dataset.build import DATASET_VERSION, SPLITS
 from toolchain.errors import InputError
-from toolchain import safetensors_io
+from toolchain import safetensors_io, strict_json
 
 
 def read_manifest(root: str | Path) -> dict:
     root = Path(root)
     path = root / "manifest.json"
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(root, "not a dataset directory (no manifest.json); build one with `sddt data build`") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(path, f"is not valid JSON ({e})") from None
+    if root.exists() and not root.is_dir():
+        raise InputError(root, "is a file, not a dataset directory; pass the directory `sddt data build` wrote")
+    if not path.is_file():
+        raise InputError(root, "not a dataset directory (no manifest.json); build one with `sddt data build`")
+    manifest = strict_json.load_file(path, "JSON")
     if not isinstance(manifest, dict) or manifest.get("dataset_version") != DATASET_VERSION:
         raise InputError(path, f"dataset version {manifest.get('dataset_version') if isinstance(manifest, dict) else None!r} is not {DATASET_VERSION!r}")
+    _check_manifest(path, manifest)
     return manifest
+
+
+def _plain_relative(name) -> bool:
+    return isinstance(name, str) and bool(name) and not Path(name).is_absolute() and ".." not in Path(name).parts
+
+
+def _check_manifest(path: Path, m: dict) -> None:
+    """The keys the toolchain reads, with their types: a manifest without them is bad input here,
+    not a KeyError in whichever command reads it first."""
+    def bad(what: str):
+        raise InputError(path, f"is not a dataset manifest of this toolchain: {what}")
+
+    cfg = m.get("config")
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("features"), dict):
+        bad("`config` (with `features`) is missing or not an object")
+    splits = m.get("splits")
+    if not isinstance(splits, dict):
+        bad("`splits` is missing or not an object")
+    for split in SPLITS:
+        info = splits.get(split)
+        if not isinstance(info, dict):
+            bad(f"`splits.{split}` is missing or not an object")
+        if not isinstance(info.get("samples"), int) or isinstance(info.get("samples"), bool) or info["samples"] < 0:
+            bad(f"`splits.{split}.samples` is not a count")
+        shards = info.get("shards")
+        if not isinstance(shards, list):
+            bad(f"`splits.{split}.shards` is missing or not a list")
+        for sh in shards:
+            if not (isinstance(sh, dict) and _plain_relative(sh.get("file")) and isinstance(sh.get("sha256"), str)
+                    and isinstance(sh.get("samples"), int) and not isinstance(sh.get("samples"), bool) and sh["samples"] >= 0):
+                bad(f"a shard of `splits.{split}` is not {{file, sha256, samples}} (got {json.dumps(sh)[:60]})")
+        if sum(sh["samples"] for sh in shards) != info["samples"]:
+            bad(f"`splits.{split}.samples` is not the sum of its shards' samples")
+    sources = m.get("sources")
+    if not isinstance(sources, list) or not all(isinstance(s, dict) and _plain_relative(s.get("file")) and isinstance(s.get("sha256"), str)
+                                                and s.get("split") in SPLITS for s in sources):
+        bad("`sources` is missing or not a list of {file, sha256, split}")
 
 
 def read_normalization(root: str | Path, manifest: dict | None = None) -> dict:
@@ -41,7 +78,7 @@ def read_normalization(root: str | Path, manifest: dict | None = None) -> dict:
     path = root / "normalization.json"
     if not path.exists() or sha256_file(path) != manifest.get("normalization_sha256"):
         raise InputError(path, "missing or does not match the SHA-256 in manifest.json")
-    return json.loads(path.read_text())
+    return strict_json.load_file(path, "JSON")
 
 
 class DriveDataset(torch.utils.data.Dataset):

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from toolchain.evaluation.geometry import polyline_arclength, project_to_polyline
+from toolchain.synth.traffic import idm_acceleration
 
 DT = 0.1
 
@@ -113,17 +114,15 @@ class IDMPlanner:
         pos_s = s_ego
         for k in range(F):
             t = (k + 1) * DT
-            acc = self.a * (1 - (v / v0) ** 4)
+            gap, v_lead = np.inf, 0.0                  # no leader
             if len(obs_s):
                 lead_s = obs_s + obs_v * (t - DT)
                 gaps = lead_s - pos_s - (obs_len + self.ego_len) / 2
                 ahead = gaps > -1.0
                 if ahead.any():
                     j = np.argmin(np.where(ahead, gaps, np.inf))
-                    gap = max(gaps[j], 0.1)
-                    s_star = self.s0 + max(0.0, v * self.T + v * (v - obs_v[j]) / (2 * np.sqrt(self.a * self.b)))
-                    acc -= self.a * (s_star / gap) ** 2
-            acc = float(np.clip(acc, -8.0, self.a))
+                    gap, v_lead = gaps[j], obs_v[j]
+            acc = float(idm_acceleration(v, v0, gap, v_lead, self.a, self.b, self.T, self.s0))
             v_new = max(0.0, v + acc * DT)
             pos_s += 0.5 * (v + v_new) * DT
             v = v_new

@@ -29,6 +29,7 @@ from toolchain.evaluation.metrics import SceneAgents
 from toolchain.evaluation.scenario import Scenario, track_states
 from toolchain.logformat.topics import STYLES
 from toolchain.progress import Progress
+from toolchain.synth.traffic import idm_acceleration
 
 DT = 0.1
 MAX_STEER = 0.6
@@ -50,9 +51,21 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+# the reactive agents' IDM parameters
+REACTIVE_A_MAX = 1.5        # m/s^2
+REACTIVE_B_COMF = 2.0       # m/s^2, also the stop command when the log has the agent stopped
+REACTIVE_HEADWAY = 1.5      # s
+REACTIVE_MIN_GAP = 2.0      # m
+REACTIVE_ACCEL_CAP = 2.0    # m/s^2, the acceleration clip
+REACTIVE_STOP_SPEED = 0.3   # m/s: a logged speed below this is a stop
+REACTIVE_MIN_V0 = 0.5       # m/s: the desired-speed floor
+REACTIVE_LANE_HALF = 1.8    # m: the ego is a leader within this lateral offset of the path ...
+REACTIVE_HORIZON = 50.0     # m: ... and this far ahead
+
+
 class _ReactiveAgents:
     """Vehicles and cyclists that follow their logged paths at their logged speeds, under IDM with
-    the ego as a possible leader (a = 1.5, b = 2.0 m/s^2, T = 1.5 s, s0 = 2 m)."""
+    the ego as a possible leader (REACTIVE_*: a = 1.5, b = 2.0 m/s^2, T = 1.5 s, s0 = 2 m)."""
 
     def __init__(self, sc: Scenario, ego_len: float):
         self.sc = sc
@@ -91,13 +104,12 @@ class _ReactiveAgents:
                 it["s"], it["v"] = float(sp[0]), v_des
             else:
                 se, lat = project_to_polyline(ego[None, :2], it["path"])
-                acc = 1.5 * (1 - (it["v"] / max(v_des, 0.5)) ** 4) if v_des > 0.3 else -2.0 * np.sign(it["v"])
+                stop = None if v_des > REACTIVE_STOP_SPEED else -REACTIVE_B_COMF * np.sign(it["v"])
                 gap = float(se[0] - it["s"]) - (it["len"] + self.ego_len) / 2
-                if abs(lat[0]) < 1.8 and -self.ego_len < gap < 50.0:
-                    g = max(gap, 0.1)
-                    s_star = 2.0 + max(0.0, it["v"] * 1.5 + it["v"] * (it["v"] - ego[3]) / (2 * np.sqrt(1.5 * 2.0)))
-                    acc -= 1.5 * (s_star / g) ** 2
-                acc = float(np.clip(acc, -8.0, 2.0))
+                if not (abs(lat[0]) < REACTIVE_LANE_HALF and -self.ego_len < gap < REACTIVE_HORIZON):
+                    gap = np.inf                       # the ego is not its leader
+                acc = float(idm_acceleration(it["v"], max(v_des, REACTIVE_MIN_V0), gap, ego[3], REACTIVE_A_MAX, REACTIVE_B_COMF,
+                                             REACTIVE_HEADWAY, REACTIVE_MIN_GAP, a_hi=REACTIVE_ACCEL_CAP, free=stop))
                 v_new = max(0.0, it["v"] + acc * DT)
                 it["s"] += 0.5 * (it["v"] + v_new) * DT
                 it["v"] = v_new

@@ -47,6 +47,31 @@ def split_logs(data_dir: str | Path, split: str, logs_dir: str | Path | None = N
     return logs, FeatureConfig(**manifest["config"]["features"])
 
 
+def _features_dict(f: dict) -> dict:
+    """Feature settings with the defaults of settings an older writer did not record."""
+    try:
+        return FeatureConfig(**f).to_dict()
+    except (TypeError, ValueError):
+        return dict(f)
+
+
+def check_features(data_dir, dataset_features: dict, planners: dict) -> None:
+    """A model planning on samples cut with other feature settings (stride, max_agents, agent_range,
+    ...) than it was trained on is refused: InputError naming the dataset and the differing keys.
+    A planner declares its training settings as a `features` attribute (the model meta's)."""
+    ours = _features_dict(dataset_features)
+    for name, planner in planners.items():
+        theirs = getattr(planner, "features", None)
+        if theirs is None:
+            continue
+        theirs = _features_dict(theirs)
+        diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+        if diff:
+            what = ", ".join(f"{k} {ours.get(k)!r} (model {theirs.get(k)!r})" for k in diff)
+            raise InputError(data_dir, f"was built with other feature settings than planner {name!r} was trained on: {what}; "
+                                       "rebuild it with the model's settings (sddt data build --stride/--max-agents/--agent-range)")
+
+
 def _mean(rows, key):
     vals = [r[key] for r in rows if r.get(key) is not None and np.isfinite(r[key])]
     return float(np.mean(vals)) if vals else float("nan")
@@ -79,6 +104,8 @@ def evaluate(planners: dict, data_dir, split: str = "test", mode: str = "closed"
         raise InputError(None, f"unknown mode {mode!r} (closed or open)")
     if style != "all" and style not in STYLES:
         raise InputError(None, f"unknown style {style!r} (all, {', '.join(STYLES)})")
+    manifest = read_manifest(data_dir)
+    check_features(data_dir, manifest.get("config", {}).get("features", {}), planners)
     logs, fcfg = split_logs(data_dir, split, logs_dir)
     scenarios = make_scenarios(logs, duration, fcfg.history, max_per_log=per_log)
     if style != "all":

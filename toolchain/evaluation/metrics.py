@@ -147,7 +147,6 @@ def _at_fault(ego: np.ndarray, ego_len: float, speed: np.ndarray, agent_xy: np.n
 
 
 def no_collision(traj: np.ndarray, ego_size, agents: SceneAgents, cfg: MetricConfig = MetricConfig()) -> tuple[float, list[dict]]:
-    T = len(traj)
     ego_c = box_corners(traj[:, 0], traj[:, 1], traj[:, 2], ego_size[0], ego_size[1])       # (T, 4, 2)
     if not len(agents.length):
         return 1.0, []
@@ -236,10 +235,27 @@ def pdms(nc: float, dac: float, ttc: float, ep: float, c: float) -> float:
     return nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12.0
 
 
+def _as_numpy(x) -> np.ndarray:
+    if hasattr(x, "detach"):           # a torch tensor (any device); metrics stay torch-free
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def ade_fde(a, b) -> tuple[np.ndarray, np.ndarray]:
+    """The one ADE / FDE: trajectories (..., T, >= 2) in metres (numpy or torch), compared over
+    their common horizon on x, y; returns the mean and the final displacement per leading index."""
+    a, b = _as_numpy(a), _as_numpy(b)
+    n = min(a.shape[-2], b.shape[-2])
+    if n == 0:
+        raise ValueError("ADE / FDE of an empty trajectory")
+    d = np.sqrt(((a[..., :n, :2] - b[..., :n, :2]) ** 2).sum(-1))
+    return d.mean(-1), d[..., -1]
+
+
 def displacement_errors(traj: np.ndarray, expert: np.ndarray) -> tuple[float, float]:
-    n = min(len(traj), len(expert))
-    d = np.linalg.norm(traj[:n, :2] - expert[:n, :2], axis=1)
-    return float(d.mean()), float(d[-1])
+    """ADE, FDE (m) of one trajectory against the expert's."""
+    ade, fde = ade_fde(traj, expert)
+    return float(ade), float(fde)
 
 
 def style_statistics(traj: np.ndarray, agents: SceneAgents, ego_size) -> dict:

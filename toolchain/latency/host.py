@@ -252,16 +252,16 @@ def host_profile_toml(m: dict) -> str:
              f'int8_tops_dense = {{ value = {m["int8_tops"]:.6f}, source = "{src}: torch._int_mm {shape}" }}',
              f'fp16_tflops_dense = {{ value = {m["fp16_tflops"]:.6f}, source = "{src}: torch.mm float16 {shape}" }}',
              f'fp32_tflops = {{ value = {m["fp32_tflops"]:.6f}, source = "{src}: torch.mm float32 {shape}" }}',
-             f'efficiency = {{ value = 1.0, source = "the throughputs above are measured, so no further efficiency factor" }}', "",
+             'efficiency = { value = 1.0, source = "the throughputs above are measured, so no further efficiency factor" }', "",
              "[memory]",
              f'bandwidth_gbps = {{ value = {m["bandwidth_gbps"]:.3f}, source = "{src}: a 4 MB copy (cache-resident, like the planner\'s activations)" }}',
              f'achievable_fraction = {{ value = 1.0, source = "measured bandwidth; DRAM-sized copy: {m["dram_gbps"]:.1f} GB/s" }}', "",
              "[launch]",
-             f'eager_us = {{ value = 0.0, source = "a CPU launches no kernels: the dispatch cost below covers each op" }}',
-             f'cuda_graph_us = {{ value = 0.0, source = "a CPU launches no kernels" }}', "",
+             'eager_us = { value = 0.0, source = "a CPU launches no kernels: the dispatch cost below covers each op" }',
+             'cuda_graph_us = { value = 0.0, source = "a CPU launches no kernels" }', "",
              "[cpu]",
              f'cores = {{ value = {m["cores"]}, source = "{src}: os.cpu_count()" }}',
-             f'clock_ghz = {{ value = 0.0, source = "not measured (the throughputs above are)" }}',
+             'clock_ghz = { value = 0.0, source = "not measured (the throughputs above are)" }',
              f'gflops_per_core = {{ value = {m["fp32_tflops"] * 1e3 / max(1, m["threads"]):.3f}, source = "{src}: FP32 throughput / threads" }}',
              f'op_dispatch_us = {{ value = {m["dispatch_us"]:.3f}, source = "{src}: eager attention + feed-forward block on tiny tensors without gradients, time / aten ops" }}',
              f'elementwise_gelems = {{ value = {m["elementwise_gelems"]:.4f}, source = "{src}: add, mul, exp, GELU, softmax, broadcast mask fill and norm on 81,920 elements, G elements / s after the dispatch cost" }}',
@@ -275,6 +275,33 @@ def host_profile_toml(m: dict) -> str:
 def write_host_profile(path, m: dict) -> None:
     with atomic_file(path, "w") as f:
         f.write(host_profile_toml(m))
+
+
+def validate_host_profile(host_profile, out_dir):
+    """The host profile a validation prices the host with: `host_profile` if given (a .toml path, or
+    the name `host`: the user's calibration from `sddt profile calibrate`), else this machine
+    calibrated afresh into OUT_DIR/host.toml, beside the report that uses it. Never the package's
+    directory. Returns the loaded Profile."""
+    from pathlib import Path
+
+    if host_profile is not None:
+        return load_host_profile(host_profile)
+    path = Path(out_dir) / "host.toml"
+    write_host_profile(path, calibrate_host())
+    return load_host_profile(path)
+
+
+def load_host_profile(name_or_path):
+    """A host profile (device = "cpu", e.g. one `sddt profile calibrate` wrote); a target board's
+    profile or a missing / damaged file is bad input naming the file."""
+    from toolchain.errors import InputError
+    from toolchain.latency.profiles import load_profile
+
+    prof = load_profile(name_or_path)
+    if prof.device != "cpu":
+        raise InputError(prof.path, f"is the {prof.device} profile {prof.name!r}, not a host (cpu) profile "
+                                    "(write one with `sddt profile calibrate --out FILE`)")
+    return prof
 
 
 def stage_timer(cuda: bool, times: dict, cpu_times: dict | None = None):

@@ -87,14 +87,7 @@ def _kind(func) -> str:
 
 def _gemm_flops(func, args, out) -> float:
     name = GEMMS[func]
-    if name in ("mm", "int_mm"):
-        a, b = args[0], args[1]
-    elif name == "addmm":
-        a, b = args[1], args[2]
-    elif name == "bmm":
-        a, b = args[0], args[1]
-    else:
-        a, b = args[1], args[2]
+    a = args[0] if name in ("mm", "int_mm", "bmm") else args[1]     # addmm / baddbmm: (input, a, b)
     return 2.0 * out.numel() * a.shape[-1]
 
 

@@ -7,17 +7,42 @@
 GPU profiles also carry sm_count and clock_ghz. The `host` profile is measured on the running
 machine by `sddt profile calibrate` (device = "cpu"): its matmul throughput per dtype, memory
 bandwidth and per-op dispatch cost come from timings, not from a data sheet.
+
+Where they live: the target profiles are the repository's top-level `profiles/*.toml`, shipped in
+a wheel as package data `toolchain/profiles/*.toml` (setup.py copies them) and read with
+importlib.resources; an editable install or a source checkout reads `profiles/` itself. Nothing is
+ever written there. The host calibration is the user's, not the package's: the name `host` means
+`$XDG_CACHE_HOME/sddt/host.toml` (default ~/.cache/sddt/host.toml), where `sddt profile calibrate`
+writes by default; `sddt validate` and the pipeline keep their own (see `validate_host_profile`).
 """
 
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 from toolchain.errors import InputError
 
-PROFILE_DIR = Path(__file__).resolve().parents[2] / "profiles"
+HOST = "host"                   # the name of the measured host profile (never a shipped file)
+
+
+def shipped_profile_dir():
+    """The shipped target profiles (read-only): the package data of an installed wheel, else the
+    checkout's top-level profiles/ (an editable install, tests). A Traversable (a Path on disk)."""
+    data = resources.files("toolchain") / "profiles"
+    if data.is_dir():
+        return data
+    return Path(__file__).resolve().parents[2] / "profiles"
+
+
+def host_profile_path() -> Path:
+    """The user's host calibration: $XDG_CACHE_HOME/sddt/host.toml (default ~/.cache/sddt/host.toml)."""
+    cache = os.environ.get("XDG_CACHE_HOME") or ""
+    base = Path(cache) if os.path.isabs(cache) else Path.home() / ".cache"     # the XDG spec: ignore a relative value
+    return base / "sddt" / "host.toml"
 REQUIRED = {"compute": ("int8_tops_dense", "fp16_tflops_dense", "fp32_tflops", "efficiency"),
             "memory": ("bandwidth_gbps", "achievable_fraction"),
             "launch": ("eager_us", "cuda_graph_us"),
@@ -59,18 +84,20 @@ class Profile:
                 "values": self.values, "path": self.path}
 
 
-def _resolve(name_or_path: str | Path) -> Path:
+def _resolve(name_or_path: str | Path):
+    if isinstance(name_or_path, str) and name_or_path == HOST:
+        return host_profile_path()
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
-    return PROFILE_DIR / f"{name_or_path}.toml"
+    return shipped_profile_dir() / f"{name_or_path}.toml"
 
 
 def load_profile(name_or_path: str | Path) -> Profile:
     path = _resolve(name_or_path)
     if not path.is_file():
         known = ", ".join(list_profiles()) or "none"
-        hint = " (run `sddt profile calibrate` first)" if str(name_or_path) == "host" else ""
+        hint = " (run `sddt profile calibrate` first)" if str(name_or_path) == HOST else ""
         raise InputError(path, f"no such hardware profile{hint}; known: {known}")
     try:
         doc = tomllib.loads(path.read_text())
@@ -108,4 +135,6 @@ def load_profile(name_or_path: str | Path) -> Profile:
 
 
 def list_profiles() -> list[str]:
-    return sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
+    """The shipped target profiles' names (not the host calibration: it is measured, not shipped)."""
+    return sorted(p.name[:-len(".toml")] for p in shipped_profile_dir().iterdir()
+                  if p.name.endswith(".toml") and p.name != f"{HOST}.toml" and p.is_file())

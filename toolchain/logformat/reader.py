@@ -14,6 +14,7 @@ links, traffic lights and routes referring to lanes that exist; the `sddt.log` m
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import math
@@ -31,6 +32,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 
+from toolchain import strict_json
 from toolchain.errors import InputError
 from toolchain.logformat.topics import (
     FRAME_PERIOD_NS,
@@ -41,6 +43,7 @@ from toolchain.logformat.topics import (
     REQUIRED_TOPICS,
     STYLES,
     TOPIC_BY_NAME,
+    schema,
     validator,
 )
 
@@ -54,6 +57,16 @@ _DAMAGE = (McapError, ValueError, KeyError, IndexError, struct.error, EOFError, 
 
 EGO_FIELDS = ("x", "y", "heading", "v_lon", "v_lat", "a_lon", "a_lat", "yaw_rate")
 OBJ_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width")
+# Message field names of the columns above (for error lines naming the field).
+EGO_KEYS = ("pose.x", "pose.y", "pose.heading", "velocity.longitudinal", "velocity.lateral",
+            "acceleration.longitudinal", "acceleration.lateral", "yaw_rate")
+OBJ_KEYS = ("pose.x", "pose.y", "pose.heading", "velocity.x", "velocity.y", "size.length", "size.width")
+# Bound on every coordinate and state value (m, m/s, ...): a map frame is a few km across, and
+# values near the float maximum overflow to infinity in the feature transforms downstream.
+MAX_ABS_VALUE = 1e6
+# Timestamps (ns since the epoch) must lie in [0, 2^62): later arithmetic (differences, offsets)
+# then cannot overflow int64.
+MAX_TIMESTAMP_NS = 1 << 62
 
 
 # ------------------------------------------------------------------------------------------------
@@ -95,6 +108,11 @@ class Recovery:
     truncated: bool              # the file ended before its footer
     frames_recovered: int
     frame_gaps: int              # missing 10 Hz frames inside the recovered span
+    # The sddt.log metadata record lies outside the chunks: only the data-section CRC (in the
+    # DataEnd record) covers it. "ok": that CRC checks out; "unverified": no CRC survived (a
+    # truncated file) or the failure may come from a damaged chunk, so the record is taken on trust.
+    # (A failure with every chunk intact means the record itself may be damaged: the log is refused.)
+    metadata_crc: str = "ok"
 
     def summary(self) -> str:
         parts = [f"recovered {self.frames_recovered} frames, {self.messages_recovered} messages"]
@@ -108,6 +126,8 @@ class Recovery:
             parts.append(f"{self.messages_dropped} invalid messages dropped")
         if self.truncated:
             parts.append("file truncated: anything recorded after the last complete chunk is lost")
+        if self.metadata_crc != "ok":
+            parts.append("the sddt.log metadata record (scene group, vehicle size) is not covered by a valid CRC: taken on trust, review it")
         return "; ".join(parts)
 
 
@@ -253,6 +273,7 @@ class _Raw:
     message_encoding: str
     log_time: int
     data: bytes
+    schema_data: bytes = b""
 
 
 def _check_magic(path: Path, sink: _Sink) -> int:
@@ -290,7 +311,7 @@ def _iter_stream(path: Path, sink: _Sink, metadata: dict) -> Iterator[_Raw]:
                         continue
                     sc = schemas.get(ch.schema_id)
                     yield _Raw(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
-                               ch.message_encoding, rec.log_time, rec.data)
+                               ch.message_encoding, rec.log_time, rec.data, sc.data if sc else b"")
         except _DAMAGE as e:
             if isinstance(e, EOFError) or "EndOfFile" in type(e).__name__:
                 what = "truncated MCAP (the file ends inside a record, before its footer)"
@@ -334,7 +355,8 @@ def _iter_recover(path: Path, sink: _Sink, metadata: dict, stats: dict) -> Itera
             pending.append(msg)
             return
         sc = schemas.get(ch.schema_id)
-        yield _Raw(ch.topic, sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding, msg.log_time, msg.data)
+        yield _Raw(ch.topic, sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding, msg.log_time, msg.data,
+                   sc.data if sc else b"")
 
     pos = 8
     n = len(data)
@@ -378,6 +400,9 @@ def _iter_recover(path: Path, sink: _Sink, metadata: dict, stats: dict) -> Itera
             elif op == Opcode.METADATA:
                 m = Metadata.read(ReadDataStream(io.BytesIO(body)))
                 metadata[m.name] = dict(m.metadata)
+            elif op == Opcode.DATA_END and ln >= 4 and "data_crc" not in stats:
+                want = struct.unpack_from("<I", body, 0)[0]
+                stats["data_crc"] = "absent" if want == 0 else ("ok" if zlib.crc32(data[:pos]) == want else "failed")
         except _DAMAGE:
             if op == Opcode.CHUNK:
                 stats["chunks_lost"] += 1
@@ -388,7 +413,8 @@ def _iter_recover(path: Path, sink: _Sink, metadata: dict, stats: dict) -> Itera
         if msg.channel_id in channels:
             ch = channels[msg.channel_id]
             sc = schemas.get(ch.schema_id)
-            yield _Raw(ch.topic, sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding, msg.log_time, msg.data)
+            yield _Raw(ch.topic, sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding, msg.log_time, msg.data,
+                       sc.data if sc else b"")
         else:
             stats["dropped"] = stats.get("dropped", 0) + 1
 
@@ -416,12 +442,105 @@ def _resync(data: bytes, start: int) -> int | None:
 # Decoding
 
 
-def _reject_constant(token: str):
-    raise ValueError(f"{token} is not valid JSON")
+def _pairs_no_duplicates(pairs):
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise ValueError("duplicate key")
+    return out
+
+
+def _no_constant(name):
+    raise ValueError(name)
+
+
+def _int64(text):
+    v = int(text)
+    if not strict_json.INT64[0] <= v <= strict_json.INT64[1]:
+        raise ValueError(text)
+    return v
+
+
+def _finite(text):
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(text)
+    return v
+
+
+_NOT_STRUCTURE = bytes(sorted(set(range(256)) - set(b'"[]{}')))
+
+
+def _nesting(data: bytes) -> int:
+    """Container depth of JSON bytes without escapes (brackets inside strings do not count)."""
+    a = np.frombuffer(data.translate(None, _NOT_STRUCTURE), dtype=np.uint8)
+    outside = (np.cumsum(a == 34) & 1) == 0
+    step = (((a == 91) | (a == 123)).astype(np.int8) - ((a == 93) | (a == 125))) * outside
+    return int(np.cumsum(step, dtype=np.int32).max(initial=0))
 
 
 def _decode(raw: _Raw) -> object:
-    return json.loads(raw.data, parse_constant=_reject_constant)
+    """Strict JSON (the rules of toolchain.strict_json): NaN / inf / 1e400, integers beyond int64,
+    duplicate keys and deep nesting are refused with InputError (its message names the field).
+
+    Fast path for the common message: the same parser hooks, and a vectorised bracket count instead
+    of walking the parsed value for its depth; anything doubtful (or failing) goes through
+    strict_json itself, which gives the exact verdict and message."""
+    data = bytes(raw.data)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None
+    if text is not None:
+        try:
+            obj = json.loads(text, object_pairs_hook=_pairs_no_duplicates, parse_constant=_no_constant,
+                             parse_float=_finite, parse_int=_int64)
+        except (ValueError, RecursionError):
+            pass
+        else:
+            if (data.count(b"[") + data.count(b"{") <= strict_json.MAX_DEPTH
+                    or (b"\\" not in data and _nesting(data) <= strict_json.MAX_DEPTH)):
+                return obj
+    try:
+        return strict_json.loads(data, None, "JSON")
+    except InputError as e:
+        field = _bad_field(data)
+        raise InputError(None, e.message + (f" at field {field}" if field else "")) from None
+
+
+def _bad_field(data: bytes) -> str | None:
+    """Path of the first number strict JSON refuses (error lines name the field); None if unknown."""
+    try:
+        obj = json.loads(data, parse_constant=float)
+    except (ValueError, RecursionError, UnicodeDecodeError):
+        return None
+    stack: list[tuple[str, object]] = [("", obj)]
+    while stack:
+        where, o = stack.pop()
+        if isinstance(o, dict):
+            stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in reversed(list(o.items())))
+        elif isinstance(o, list):
+            stack.extend((f"{where}[{i}]", v) for i, v in reversed(list(enumerate(o))))
+        elif isinstance(o, bool):
+            continue
+        elif isinstance(o, int) and not strict_json.INT64[0] <= o <= strict_json.INT64[1]:
+            return where
+        elif isinstance(o, float) and not math.isfinite(o):
+            return where
+    return None
+
+
+@functools.lru_cache(maxsize=64)
+def _schema_matches(name: str, data: bytes) -> bool:
+    """The schema record's content equals our shipped schema `name` (compared as canonical JSON)."""
+    try:
+        theirs = strict_json.loads(data, None, "JSON schema")
+    except InputError:
+        return False
+    return _canonical(theirs) == _canonical(schema(name))
+
+
+def _canonical(o) -> str:
+    return json.dumps(o, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
 
 
 def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[str, list], dict]:
@@ -431,6 +550,7 @@ def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[
     by_topic: dict[str, list] = {}
     checked_channels: dict[str, bool] = {}
     unknown: dict[str, str] = {}
+    order: dict[str, list] = {}  # topic -> [(log_time, arrival, timestamp_ns)]
     dropped = 0
     n_ok = 0
     for raw in source:
@@ -447,16 +567,21 @@ def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[
             elif raw.schema_encoding != "jsonschema" or raw.message_encoding != "json":
                 sink.error(raw.topic, f"encoding {raw.message_encoding!r}/{raw.schema_encoding!r} (expected 'json' messages with a 'jsonschema' schema)")
                 ok = False
+            elif not _schema_matches(topic.schema, bytes(raw.schema_data)):
+                # Matched by name only, a foreign schema record would pass; its content must be ours.
+                sink.error(raw.topic, f"foreign schema content: the {topic.schema!r} schema record differs from the shipped "
+                                      f"schema (toolchain/logformat/schemas/{topic.schema}.json)")
+                ok = False
             checked_channels[raw.topic] = ok
         if not ok:
             continue
         try:
             msg = _decode(raw)
-        except (ValueError, UnicodeDecodeError) as e:
+        except InputError as e:
             if recover:
                 dropped += 1
                 continue
-            sink.error(raw.topic, f"message is not valid JSON ({e})", raw.log_time)
+            sink.error(raw.topic, f"message {e.message}", raw.log_time)
             continue
         errs = validator(topic.schema).errors(msg)
         if errs:
@@ -466,7 +591,21 @@ def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[
             sink.error(raw.topic, f"message breaks schema {topic.schema}: {errs[0]}" + (f" (+{len(errs) - 1} more)" if len(errs) > 1 else ""), raw.log_time)
             continue
         by_topic.setdefault(raw.topic, []).append(msg)
+        seen = order.setdefault(raw.topic, [])
+        seen.append((raw.log_time, len(seen), msg.get("timestamp_ns")))
         n_ok += 1
+    for name, seq in order.items():
+        _check_times(name, seq, sink)
+    if recover and LOG_METADATA in metadata:
+        crc = stats.get("data_crc", "absent")
+        if crc == "failed" and not stats.get("chunks_lost") and not stats.get("bytes_unreadable"):
+            # Every chunk checks out, so the damage the data-section CRC found lies outside them:
+            # in the metadata record, possibly (a flipped scene_index would move the log to another
+            # scene group, across the train / test split). Refuse rather than trust it.
+            metadata.pop(LOG_METADATA)
+            sink.error("metadata", f"the {LOG_METADATA!r} record fails the data-section CRC (damaged outside every chunk); "
+                                   "its scene group and vehicle size cannot be trusted")
+        stats["metadata_crc"] = "ok" if crc == "ok" else "unverified"
     stats["dropped"] = stats.get("dropped", 0) + dropped
     stats["messages"] = n_ok
     for name, sch in sorted(unknown.items()):
@@ -481,6 +620,36 @@ def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[
     return by_topic, metadata
 
 
+def _check_times(topic: str, seq: list, sink: _Sink) -> None:
+    """timestamp_ns in range and never decreasing in the order the messages were recorded (their
+    MCAP log time, then file order): swapped or backward-running stamps are not a valid log."""
+    seq.sort(key=lambda r: (r[0], r[1]))
+    prev = None
+    for _, _, ts in seq:
+        if ts is None:
+            continue
+        if not 0 <= ts < MAX_TIMESTAMP_NS:
+            sink.error(topic, f"timestamp_ns {ts} is out of range (0 to 2^62 ns)")
+            return
+        if prev is not None and ts < prev:
+            sink.error(topic, f"timestamp_ns runs backwards ({prev} then {ts}; messages out of order or timestamps swapped)", ts)
+            return
+        prev = ts
+
+
+def _bounded(where: str, values: np.ndarray, keys, sink: _Sink, times=None) -> bool:
+    """Every value finite and within MAX_ABS_VALUE; else one error naming the field."""
+    if values.size == 0:
+        return True
+    bad = ~(np.abs(values) <= MAX_ABS_VALUE)
+    if not bad.any():
+        return True
+    r, c = (int(i) for i in np.argwhere(bad.reshape(len(values), -1))[0])
+    t = None if times is None else int(times[r])
+    sink.error(where, f"{keys[c]} = {float(values.reshape(len(values), -1)[r, c]):g} is out of range (|value| <= {MAX_ABS_VALUE:g})", t)
+    return False
+
+
 def _pts(a) -> np.ndarray:
     return np.asarray(a, dtype=np.float64).reshape(-1, 2)
 
@@ -491,6 +660,11 @@ def _build_map(msg: dict, sink: _Sink) -> MapData:
         if ln["id"] in lanes:
             sink.error("/map", f"duplicate lane id {ln['id']}")
             continue
+        for key in ("centerline", "left_boundary", "right_boundary"):
+            if not _bounded("/map", _pts(ln[key]), (f"lane {ln['id']} {key} x", f"lane {ln['id']} {key} y"), sink):
+                raise _Abort
+        if not _bounded("/map", np.array([float(ln["speed_limit"])]), (f"lane {ln['id']} speed_limit",), sink):
+            raise _Abort
         c = _pts(ln["centerline"])
         if float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()) < 0.1:
             sink.error("/map", f"lane {ln['id']} has a centerline shorter than 0.1 m")
@@ -505,6 +679,10 @@ def _build_map(msg: dict, sink: _Sink) -> MapData:
             bad = [i for i in getattr(lane, kind) if i not in lanes]
             if bad:
                 sink.error("/map", f"lane {lane.id} {kind} refer to lanes that do not exist: {bad}")
+    for key in ("drivable_area", "crosswalks"):
+        for k, poly in enumerate(msg.get(key, [])):
+            if not _bounded("/map", _pts(poly["polygon"]), (f"{key}[{k}] x", f"{key}[{k}] y"), sink):
+                raise _Abort
     return MapData(
         map_id=msg["map_id"], lanes=lanes,
         drivable_area=[_pts(p["polygon"]) for p in msg["drivable_area"]],
@@ -544,6 +722,8 @@ def _assemble(path: Path, by_topic: dict[str, list], meta: dict, sink: _Sink) ->
                      m["yaw_rate"]] for m in ego_msgs], dtype=np.float64).reshape(-1, 8)
     if len(t) < 2:
         sink.error("/ego/state", f"{len(t)} ego state message(s): a drive log needs a time series")
+        raise _Abort
+    if not _bounded("/ego/state", ego, EGO_KEYS, sink, t):
         raise _Abort
     dt = np.diff(t)
     if np.any(dt == 0):
@@ -612,6 +792,7 @@ def _assemble(path: Path, by_topic: dict[str, list], meta: dict, sink: _Sink) ->
     obj_class = np.asarray(rows_c, dtype=np.int8)[order]
     obj_state = np.asarray(rows_s, dtype=np.float64).reshape(-1, 7)[order]
     obj_conf = np.asarray(rows_conf, dtype=np.float32)[order]
+    _bounded("/perception/objects", obj_state, OBJ_KEYS, sink, t[obj_frame] if len(obj_frame) else None)
 
     # -- traffic lights ----------------------------------------------------------------------
     light_present = np.zeros(F, dtype=bool)
@@ -679,6 +860,7 @@ def _run(path: str | Path, strict: bool, recover: bool) -> tuple[DriveLog | None
                 chunks_ok=stats["chunks_ok"], chunks_lost=stats["chunks_lost"],
                 messages_recovered=stats.get("messages", 0), messages_dropped=stats.get("dropped", 0),
                 truncated=stats["truncated"], frames_recovered=log.num_frames, frame_gaps=gaps,
+                metadata_crc=stats.get("metadata_crc", "unverified"),
             )
     return log, sink
 

@@ -87,8 +87,7 @@ class VizStage:
     rerun recording, the three styles' BEV render, the models' BEV render)."""
     log: str = ""                     # a log file name in the data stage's logs ("" = the first test-split log)
     style: str = "normal"
-    every: int = 10                   # plan every k-th frame
-    candidates: int = 16
+    every: int = 10                   # plan every k-th frame (K, steps, guidance: the deployable's manifest)
     seed: int = 0
     enabled: bool = True
 
@@ -106,6 +105,10 @@ class ValidateStage:
     duration: float = 15.0
     student: bool = True              # also measure and predict the FP32 student on the host
     seed: int = 0
+    # the host profile the host latency is priced with: a .toml path or `host` (the user's `sddt
+    # profile calibrate`); "" = this machine calibrated once into RUNDIR/host/host.toml. Its content
+    # hash is part of the stage's key either way.
+    host_profile: str = ""
 
     RUNTIME = ()
 

@@ -13,6 +13,10 @@ Run directory (`--out RUNDIR`, default runs/default):
                                 deployable), viz/out/{planner.rrd,styles.png,models.png,viz.json},
                                 validate/out/{report.json,report.md,figures/*.png},
                                 gate/out/{gates.json,gates.md,junit.xml}
+    RUNDIR/host/host.toml       this machine's host profile (`sddt profile calibrate`), measured once
+                                before the validate stage first runs and kept; the validate stage's
+                                key holds its content hash (or, when [validate] host_profile names
+                                a file instead, that file's)
     RUNDIR/deployable           a relative link to stages/export/out
     RUNDIR/reports/             copies of the validate report (and its figures/), the gate outputs
                                 and the viz renders (viz/)
@@ -38,7 +42,6 @@ import json
 import os
 import platform
 import shutil
-import subprocess
 import sys
 import time
 import traceback
@@ -48,6 +51,7 @@ from pathlib import Path
 from toolchain import __version__
 from toolchain.atomic import atomic_file, finite, sha256_file, write_json
 from toolchain.errors import InputError
+from toolchain.gitrev import git_commit
 from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
 
 # bump a stage's version when its code changes what it writes: old cache entries then rerun
@@ -80,19 +84,6 @@ def digest_tree(paths: list[Path], root: Path) -> str:
 
 def _canon(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
-
-
-def git_commit() -> str | None:
-    try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
-                           timeout=10)
-        if r.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).resolve().parent,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return r.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 # ---- the stages ---------------------------------------------------------------------------------------
@@ -234,12 +225,15 @@ class DistillStage(Stage):
         out = {"steps": s["steps"], "resumed_from": s["resumed_from"], "parameters": s.get("parameters"), "val_loss": s.get("val_loss")}
         if self.cfg.report_scenes > 0:
             teacher, tmeta = load_model(teacher_dir)
-            student, _ = load_model(self.out / "model")
+            student, smeta = load_model(self.out / "model")
+            timesteps = (smeta.get("deploy") or {}).get("timesteps")      # the student's deployment steps
             rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), self.path("data", "dataset"),
-                                 scenes=self.cfg.report_scenes, teacher_ddpm=self.cfg.report_ddpm, quiet=quiet)
+                                 scenes=self.cfg.report_scenes, teacher_ddpm=self.cfg.report_ddpm, quiet=quiet,
+                                 timesteps=timesteps)
             write_json(self.out / "report.json", rep)
-            fid = rep.get("fidelity", {}).get("student_ddim15_vs_teacher_ddim15", {})
-            out.update(ratio_parameters=rep["ratios"]["parameters"], ade_to_teacher_ddim15=fid.get("ade"))
+            n = len(rep["ddim_timesteps"])
+            fid = rep.get("fidelity", {}).get(f"student_ddim{n}_vs_teacher_ddim{n}", {})
+            out.update(ratio_parameters=rep["ratios"]["parameters"], **{f"ade_to_teacher_ddim{n}": fid.get("ade")})
         return out
 
 
@@ -287,8 +281,8 @@ class VizStage(Stage):
         c = self.cfg
         if c.style not in STYLES:
             raise InputError(None, f"[viz] unknown style {c.style!r} (choose from {', '.join(STYLES)})")
-        if c.every < 1 or c.candidates < 1:
-            raise InputError(None, "[viz] every and candidates must be >= 1")
+        if c.every < 1:
+            raise InputError(None, "[viz] every must be >= 1")
         return key_dict(c)
 
     def _log(self) -> Path:
@@ -303,12 +297,11 @@ class VizStage(Stage):
         return logs / (test[0] if test else m["sources"][0]["file"])
 
     def execute(self, quiet):
-        from quant.artifact import load_artifact
+        from quant.artifact import load_artifact, planner_config
         from teacher.train import load_model
         from toolchain.atomic import atomic_dir
-        from toolchain.diffusion.samplers import SamplerSpec
         from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
-        from toolchain.planning.planner import Planner, PlannerConfig
+        from toolchain.planning.planner import Planner
         from toolchain.viz.run import viz
 
         c = self.cfg
@@ -319,7 +312,7 @@ class VizStage(Stage):
         student, _ = load_model(self.path("distill", "model"), kinds=("sdd-student",))
         deploy, manifest = load_artifact(self.path("export"), int8_kernel="int", fp16="emulate")
         schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
-        pcfg = PlannerConfig(num_candidates=c.candidates, sampler=SamplerSpec("ddim", len(deploy.timesteps)))
+        pcfg = planner_config(manifest, self.path("export", "manifest.json"))   # all three as the deployable plans
         planners = {"teacher": Planner(teacher, schedule, pcfg), "student": Planner(student, schedule, pcfg),
                     "deployable": Planner(deploy, schedule, pcfg)}
         log = self._log()
@@ -334,11 +327,24 @@ class VizStage(Stage):
 class ValidateStage(Stage):
     name = "validate"
 
+    def host_profile(self) -> Path:
+        """The host profile file: [validate] host_profile if set, else this machine calibrated once
+        into RUNDIR/host/host.toml and kept (remove it, or rewrite it with `sddt profile calibrate
+        --out RUNDIR/host/host.toml`, to recalibrate: its hash is in the key, so validate reruns)."""
+        from toolchain.latency.host import calibrate_host, load_host_profile, write_host_profile
+
+        if self.cfg.host_profile:
+            return Path(load_host_profile(self.cfg.host_profile).path)
+        p = self.run.root / "host" / "host.toml"
+        if not p.is_file():
+            write_host_profile(p, calibrate_host())
+        return Path(load_host_profile(p).path)
+
     def resolved(self):
         from toolchain.latency.profiles import load_profile
 
         load_profile(self.cfg.profile)       # an unknown target is bad input before anything is removed
-        return key_dict(self.cfg)
+        return dict(key_dict(self.cfg), host_profile_sha256=sha256_file(self.host_profile()))
 
     def execute(self, quiet):
         from toolchain.validate import validate
@@ -346,7 +352,8 @@ class ValidateStage(Stage):
         c = self.cfg
         r = validate(self.path("export"), self.path("teacher", "model"), self.path("data", "dataset"), c.profile, self.out,
                      student_path=self.path("distill", "model") if c.student else None, scenes=c.scenes, runs=c.runs,
-                     closed_loop=c.closed_loop, per_log=c.per_log, duration=c.duration, quiet=quiet, seed=c.seed)
+                     closed_loop=c.closed_loop, per_log=c.per_log, duration=c.duration, quiet=quiet, seed=c.seed,
+                     host_profile=self.host_profile())
         t = r["latency"]["target"] or {}
         out = {"ade_to_teacher_median_m": r["fidelity"]["open_loop"]["ade_m"]["median"],
                f"predicted_total_ms[{c.profile}]": t.get("total_ms")}

@@ -17,6 +17,7 @@ import numpy as np
 
 from toolchain import __version__
 from toolchain.atomic import sha256_file, write_json
+from toolchain import strict_json
 from toolchain.errors import InputError
 from toolchain.logformat.topics import FORMAT_VERSION
 from toolchain.logformat.writer import DriveLogWriter
@@ -112,17 +113,48 @@ def _work(args):
     return generate_log(cfg, spec, Path(out_dir))
 
 
-def synth(cfg: SynthConfig, out_dir: str | Path, workers: int | None = None, quiet: bool = False) -> dict:
-    """Write the logs and `synth_manifest.json` into out_dir; returns the manifest."""
+def _previous_logs(out: Path) -> set[str] | None:
+    """The logs an earlier synth wrote into `out` (from its manifest), or None without one of ours."""
+    try:
+        m = strict_json.load_file(out / MANIFEST)
+    except InputError:
+        return None
+    if not (isinstance(m, dict) and str(m.get("generator", "")).startswith("sddt-synth") and isinstance(m.get("logs"), list)):
+        return None
+    names = {r.get("file") for r in m["logs"] if isinstance(r, dict)}
+    return {n for n in names if isinstance(n, str) and n and Path(n).name == n}
+
+
+def synth(cfg: SynthConfig, out_dir: str | Path, workers: int | None = None, quiet: bool = False,
+          force: bool = False) -> dict:
+    """Write the logs and `synth_manifest.json` into out_dir; returns the manifest.
+
+    An existing out_dir must be empty or hold only what an earlier synth wrote there (the logs its
+    synth_manifest.json lists); those logs are replaced. Anything else is refused, unless `force`:
+    the logs are then written beside the other files, which are left alone (a file named like a new
+    log is overwritten). Only logs an earlier manifest lists are ever deleted."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory")
+    previous: set[str] = set()
     if out.is_dir():
-        foreign = [p.name for p in out.iterdir() if not (p.name == MANIFEST or p.name.startswith("log_") or p.name.startswith("."))]
-        if foreign:
-            raise InputError(out, f"not empty and not a synth output directory (contains {foreign[:3]}); choose another --out")
+        entries = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+        listed = _previous_logs(out)
+        foreign = sorted(n for n in entries if n != MANIFEST and n not in (listed or set())) if entries else []
+        if entries and listed is None and not force:
+            raise InputError(out, f"is not empty and not a synth output directory (no {MANIFEST} of ours; contains "
+                                  f"{sorted(entries)[:3]}); choose another --out or pass --force")
+        if foreign and not force:
+            raise InputError(out, f"is not a synth output directory: it holds files an earlier `sddt data synth` did not write "
+                                  f"({foreign[:3]}); choose another --out or pass --force (they are left alone; a file named "
+                                  "like a new log is overwritten)")
+        previous = listed or set()
     out.mkdir(parents=True, exist_ok=True)
     specs = plan_logs(cfg)
+    if any(s.name not in previous for s in specs):
+        # Claim the logs about to be written first, so a rerun after an interruption recognises them.
+        write_json(out / MANIFEST, {"generator": f"sddt-synth {__version__}", "format_version": FORMAT_VERSION, "complete": False,
+                                    "logs": [{"file": n} for n in sorted(previous | {s.name for s in specs})]})
     workers = workers or min(os.cpu_count() or 1, 8)
     t_start = time.perf_counter()
     results = []
@@ -137,10 +169,11 @@ def synth(cfg: SynthConfig, out_dir: str | Path, workers: int | None = None, qui
                 results.append(generate_log(cfg, s, out))
                 bar.update(1)
     elapsed = time.perf_counter() - t_start
-    # remove logs of an earlier, larger run into the same directory
+    # remove logs of an earlier, larger run into the same directory (only those its manifest lists)
     keep = {r["file"] for r in results}
-    for p in out.glob("log_*.mcap"):
-        if p.name not in keep:
+    for name in sorted(previous - keep):
+        p = out / name
+        if p.is_file() and not p.is_symlink():
             p.unlink()
     frames = sum(r["frames"] for r in results)
     manifest = {

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from toolchain.evaluation.geometry import box_corners, boxes_overlap
 from toolchain.synth.config import DriverParams, background_driver
 from toolchain.synth.geometry import DS
 from toolchain.synth.scenes import Scene
@@ -39,10 +40,35 @@ STEER_RATE = 0.7          # rad/s
 LAT_OMEGA = 0.9           # rad/s, bandwidth of the lateral controller
 WINDOW_BACK, WINDOW_FRONT = 160.0, 230.0   # m, traffic is kept around the ego in this window
 SPAWN_CLEAR = 95.0        # m, new traffic only appears farther than this from the ego (unseen)
+SYNTH_IDM_GAP_FLOOR = 0.2   # m, the simulated drivers' IDM gap floor
+SYNTH_IDM_MIN_DECEL = -9.0  # m/s^2, their hardest IDM braking
 
 def _clip(x, lo, hi):
     """np.clip without its dispatch overhead (it dominates on the small arrays used here)."""
     return np.minimum(np.maximum(x, lo), hi)
+
+
+# ---- IDM car following (Treiber et al. 2000): the one implementation, used by the traffic simulator,
+# the IDM baseline planner and the closed-loop simulator's reactive agents ---------------------------
+IDM_DELTA = 4              # free-road acceleration exponent
+IDM_MIN_DECEL = -8.0       # m/s^2: the hardest braking the model commands (default)
+IDM_GAP_FLOOR = 0.1        # m: gaps below this count as this (no division by zero at contact)
+
+
+def idm_acceleration(v, v0, gap, v_lead, a_max, b_comf, headway, min_gap, *, gap_floor=IDM_GAP_FLOOR,
+                     a_min=IDM_MIN_DECEL, a_hi=None, free_floor=False, free=None):
+    """IDM acceleration (m/s^2), numpy-vectorised over any of its arguments:
+        a_max (1 - (v / v0)^4) - a_max (s* / gap)^2,  s* = min_gap + max(0, v T + v (v - v_lead) / (2 sqrt(a_max b_comf)))
+    clipped to [a_min, a_hi] (a_hi defaults to a_max). A gap of +inf is no leader. free_floor: the
+    free-road term is at least -b_comf (above the desired speed the driver brakes comfortably, not
+    hard); `free` replaces the free-road term (e.g. a stop command)."""
+    if free is None:
+        free = (1.0 - (v / v0) ** IDM_DELTA) * a_max
+        if free_floor:
+            free = np.maximum(free, -b_comf)
+    s_star = min_gap + np.maximum(0.0, v * headway + v * (v - v_lead) / (2 * np.sqrt(a_max * b_comf)))
+    inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, gap_floor)) ** 2, 0.0)
+    return _clip(free - a_max * inter, a_min, a_max if a_hi is None else a_hi)
 
 
 _P = ("speed_factor", "headway", "min_gap", "max_accel", "comfort_decel", "politeness", "lc_threshold",
@@ -517,13 +543,8 @@ class TrafficSim:
         v0 = np.maximum(self._v0(drv), 0.5)
         if vcap is not None:
             v0 = np.minimum(v0, vcap)
-        a, b, T, s0 = p[:, 3], p[:, 4], p[:, 1], p[:, 2]
-        free = 1.0 - (v / v0) ** 4
-        free = np.maximum(free * a, -b)  # above the desired speed: brake comfortably, not hard
-        dv = v - vlead
-        s_star = s0 + np.maximum(0.0, v * T + v * dv / (2 * np.sqrt(a * b)))
-        inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.2)) ** 2, 0.0)
-        return _clip(free - a * inter, -9.0, a)
+        return idm_acceleration(v, v0, gap, vlead, p[:, 3], p[:, 4], p[:, 1], p[:, 2], gap_floor=SYNTH_IDM_GAP_FLOOR,
+                                a_min=SYNTH_IDM_MIN_DECEL, free_floor=True)
 
     # ------------------------------------------------------------------------------------------
     def _band_center(self, drv, ahead=0.0):
@@ -591,7 +612,6 @@ class TrafficSim:
         return out, cap
 
     def step(self):
-        sc = self.scene
         drv = np.nonzero(self.alive & ((self.kind == VEH) | (self.kind == CYC)))[0]
         obs = self._obstacles(drv)
         base, tgt, cur = self._band_center(drv)
@@ -665,12 +685,12 @@ class TrafficSim:
             for j in near:
                 a = (x[me], y[me], h[me], self.Lm[i] + 0.1, self.Wm[i] + 0.1)
                 b = (x[j], y[j], h[j], self.Lm[live[j]], self.Wm[live[j]])
-                if boxes_overlap(a, b):
+                if rects_overlap(a, b):
                     # moving made it overlap? (an overlap that existed before is not ours to fix)
                     s_new, d_new, p_new = self.s[i], self.d[i], self.psi[i]
                     self.s[i], self.d[i], self.psi[i] = s_prev[k], d_prev[k], psi_prev[k]
                     xo, yo, ho = self.headings(np.array([i]))
-                    if boxes_overlap((xo[0], yo[0], ho[0], self.Lm[i] + 0.1, self.Wm[i] + 0.1), b):
+                    if rects_overlap((xo[0], yo[0], ho[0], self.Lm[i] + 0.1, self.Wm[i] + 0.1), b):
                         self.s[i], self.d[i], self.psi[i] = s_new, d_new, p_new
                     else:
                         self.v[i] = 0.0
@@ -891,24 +911,13 @@ class TrafficSim:
         x, y, h = self.headings(np.concatenate([[0], idx]))
         close = np.hypot(x[1:] - x[0], y[1:] - y[0]) < 8.0
         for k in np.nonzero(close)[0]:
-            if boxes_overlap((x[0], y[0], h[0], self.Lm[0], self.Wm[0]),
+            if rects_overlap((x[0], y[0], h[0], self.Lm[0], self.Wm[0]),
                              (x[k + 1], y[k + 1], h[k + 1], self.Lm[idx[k]], self.Wm[idx[k]])):
                 self.ego_collisions += 1
                 return
 
 
-def boxes_overlap(a, b) -> bool:
-    """Separating-axis test for two oriented rectangles (x, y, heading, length, width)."""
-    def corners(x, y, h, l, w):
-        c, s = np.cos(h), np.sin(h)
-        dx = np.array([l, l, -l, -l]) / 2
-        dy = np.array([w, -w, -w, w]) / 2
-        return np.stack([x + c * dx - s * dy, y + s * dx + c * dy], axis=1)
-
-    ca, cb = corners(*a), corners(*b)
-    for h in (a[2], a[2] + np.pi / 2, b[2], b[2] + np.pi / 2):
-        axis = np.array([np.cos(h), np.sin(h)])
-        pa, pb = ca @ axis, cb @ axis
-        if pa.max() < pb.min() or pb.max() < pa.min():
-            return False
-    return True
+def rects_overlap(a, b) -> bool:
+    """Two oriented rectangles given as (x, y, heading, length, width) overlap: the separating-axis
+    test of toolchain.evaluation.geometry (the one implementation) on their corners."""
+    return bool(boxes_overlap(box_corners(*a), box_corners(*b)))

@@ -1,0 +1,224 @@
+"""The deployable's contract (issue #16, faults 2, 5 and 7): one source of truth for the DDIM
+timesteps (the student's) and for K / sampler / guidance / selection (the manifest's planner
+section); an artifact is exactly its manifest's files and a NaN / deep manifest is bad input; the
+manifest digest is a function of the inputs; commands find the dataset through what a checkpoint
+or artifact records, verified by its content hash."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from quant.artifact import (ARTIFACT_FILES, RUN_RECORD, artifact_dataset, export, load_artifact, load_quantized,
+                            planner_config, quantize, read_manifest)
+from quant.config import QuantConfig
+from toolchain import cli
+from toolchain.diffusion.samplers import ddim_timesteps
+from toolchain.errors import InputError
+
+TINY = QuantConfig(calib_scenes=4, calib_batch=4, candidates=4, sensitivity=False, report_scenes=2)
+
+
+def _main(capsys, *argv) -> tuple[int, str]:
+    rc = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    return rc, err
+
+
+@pytest.fixture(scope="module")
+def art(smoke_run, dataset_dir, tmp_path_factory):
+    out, _, _ = smoke_run
+    root = tmp_path_factory.mktemp("contract")
+    quantize(out / "model", None, root / "q", TINY, quiet=True)          # the dataset found through the checkpoint
+    export(root / "q", root / "art", quiet=True)
+    return root / "art"
+
+
+def _copy(art, tmp_path) -> Path:
+    dst = tmp_path / "art"
+    shutil.copytree(art, dst)
+    return dst
+
+
+# ---- fault 2: K, sampler, guidance, selection from the manifest --------------------------------------
+def test_the_manifest_planner_section_is_the_one_source(art, smoke_run, one_log, tmp_path, capsys):
+    m = read_manifest(art)
+    p = m["planner"]
+    assert p["candidates"] == 4 and p["sampler"] == "ddim" and p["timesteps"] == m["timesteps"] and p["selection"] == "cost"
+    assert planner_config(m, art).num_candidates == 4
+    args = cli.build_parser().parse_args(["plan", "--artifact", str(art), "--log", str(one_log), "--style", "normal",
+                                          "--out", str(tmp_path / "p.mcap")])
+    model, meta = cli._load_deployable(args, art)
+    planner = cli._planner_from_args(args, model, meta)
+    assert planner.cfg.num_candidates == 4 and planner.cfg.guidance.mode == p["guidance"]
+    # a model keeps the CLI defaults
+    teacher, tmeta = __import__("teacher.train", fromlist=["load_model"]).load_model(smoke_run[0] / "model")
+    assert cli._planner_from_args(args, teacher, tmeta).cfg.num_candidates == 16
+    rc, _ = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "p.mcap",
+                  "--every", "60", "--quiet")
+    assert rc == 0
+    for flag, value in (("--candidates", "16"), ("--guidance", "off"), ("--selection", "base"), ("--steps", "10"),
+                        ("--sampler", "ddpm")):
+        rc, err = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "x.mcap",
+                        flag, value)
+        assert rc == 2 and str(art) in err and f"manifest fixes {flag}" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x.mcap").exists()
+    rc, _ = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "y.mcap",
+                  "--every", "60", "--candidates", "4", "--quiet")                            # the manifest's own value
+    assert rc == 0
+
+
+def test_validate_runs_at_the_manifests_k_and_finds_its_dataset(art, smoke_run, tmp_path, capsys):
+    rc, err = _main(capsys, "validate", "--artifact", art, "--teacher", smoke_run[0] / "model", "--out", tmp_path / "v",
+                    "--no-closed-loop", "--scenes", "2", "--runs", "1", "--quiet")
+    assert rc == 0, err
+    r = json.loads((tmp_path / "v" / "report.json").read_text())
+    assert r["latency"]["candidates"] == 4 and r["fidelity"]["open_loop"]["candidates"] == 4
+    assert "K = 4" in (tmp_path / "v" / "report.md").read_text()
+
+
+# ---- fault 2: the student's timesteps ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def student10(smoke_run, tmp_path_factory):
+    """The smoke teacher's weights as a student distilled for DDIM-10."""
+    out, _, _ = smoke_run
+    d = tmp_path_factory.mktemp("s10") / "model"
+    shutil.copytree(out / "model", d)
+    meta = json.loads((d / "checkpoint.json").read_text())
+    meta["kind"] = "sdd-student"
+    meta["deploy"] = {"sampler": "ddim", "steps": 10, "spacing": "trailing", "timesteps": ddim_timesteps(1000, 10)}
+    (d / "checkpoint.json").write_text(json.dumps(meta))
+    return d
+
+
+def test_a_student_distilled_for_10_steps_is_exported_with_its_10_timesteps(student10, tmp_path):
+    quantize(student10, None, tmp_path / "q", TINY, quiet=True)
+    _, qmeta = load_quantized(tmp_path / "q")
+    assert qmeta["timesteps"] == ddim_timesteps(1000, 10) and qmeta["quant_config"]["steps"] == 10
+    export(tmp_path / "q", tmp_path / "art", quiet=True)
+    model, m = load_artifact(tmp_path / "art")
+    assert model.timesteps == m["timesteps"] == m["planner"]["timesteps"] == ddim_timesteps(1000, 10)
+    assert m["planner"]["steps"] == 10
+    with pytest.raises(InputError, match="distilled for DDIM-10"):
+        quantize(student10, None, tmp_path / "q15", replace(TINY, steps=15), quiet=True)
+    assert not (tmp_path / "q15").exists()
+
+
+def test_quantize_refuses_a_config_asking_for_other_steps_with_one_line(student10, tmp_path, capsys):
+    cfg = tmp_path / "q.toml"
+    cfg.write_text("[quantize]\nsteps = 15\ncalib_scenes = 4\n")
+    rc, err = _main(capsys, "quantize", "--student", student10, "--out", tmp_path / "q", "--config", cfg, "--quiet")
+    assert rc == 2 and "DDIM-10" in err and "DDIM-15" in err and len(err.splitlines()) == 1
+
+
+# ---- fault 7: tampering ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ("nan", "deep"))
+def test_a_nan_or_deeply_nested_manifest_is_bad_input(art, smoke_run, one_log, tmp_path, capsys, kind):
+    a = _copy(art, tmp_path)
+    mf = a / "manifest.json"
+    text = mf.read_text()
+    if kind == "nan":
+        text = text.replace('"weights_bytes": ', '"weights_bytes": NaN, "x": ', 1)
+    else:
+        text = text[:-2] + ', "deep": ' + "[" * 100000 + "]" * 100000 + "}\n"
+    mf.write_text(text)
+    rc, err = _main(capsys, "plan", "--artifact", a, "--log", one_log, "--style", "normal", "--out", tmp_path / "p.mcap")
+    assert rc == 2 and "manifest.json" in err and len(err.splitlines()) == 1, err
+    rc, err = _main(capsys, "validate", "--artifact", a, "--teacher", smoke_run[0] / "model", "--out", tmp_path / "v")
+    assert rc == 2 and "manifest.json" in err and len(err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("extra", ("extra.bin", "stray.pkl", "subdir"))
+def test_a_file_or_directory_the_manifest_does_not_list_is_refused(art, one_log, tmp_path, capsys, extra):
+    a = _copy(art, tmp_path)
+    if extra == "subdir":
+        (a / extra).mkdir()
+        (a / extra / "weights.safetensors").write_bytes(b"x")
+    else:
+        (a / extra).write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(InputError, match="does not list"):
+        load_artifact(a)
+    rc, err = _main(capsys, "plan", "--artifact", a, "--log", one_log, "--style", "normal", "--out", tmp_path / "p.mcap")
+    assert rc == 2 and extra in err and len(err.splitlines()) == 1
+
+
+def test_the_run_record_is_allowed_but_not_hashed(art, tmp_path):
+    a = _copy(art, tmp_path)
+    rec = json.loads((a / RUN_RECORD).read_text())
+    assert rec["created"] and rec["dataset"]["path"]
+    rec["created"] = "1970-01-01T00:00:00Z"
+    (a / RUN_RECORD).write_text(json.dumps(rec))
+    load_artifact(a)                                     # editing the run record does not break the artifact
+    assert set(read_manifest(a)["files"]) == set(ARTIFACT_FILES)
+    assert "created" not in read_manifest(a) and "wall_s" not in json.loads((a / "quantize_report.json").read_text())
+
+
+# ---- fault 5: the dataset through the artifact / checkpoint ---------------------------------------------
+def test_the_artifact_finds_and_verifies_its_dataset(art, dataset_dir, smoke_run, tmp_path, capsys):
+    m = read_manifest(art)
+    assert artifact_dataset(art, m).resolve() == Path(dataset_dir).resolve()
+    # moved: the run record points nowhere
+    a = _copy(art, tmp_path)
+    rec = json.loads((a / RUN_RECORD).read_text())
+    rec["dataset"] = {"path": str(tmp_path / "gone"), "relative": "../gone"}
+    (a / RUN_RECORD).write_text(json.dumps(rec))
+    rc, err = _main(capsys, "validate", "--artifact", a, "--teacher", smoke_run[0] / "model", "--out", tmp_path / "v")
+    assert rc == 2 and "gone" in err and "pass --data" in err and len(err.splitlines()) == 1
+    # a different dataset at the recorded place
+    other = tmp_path / "other"
+    shutil.copytree(dataset_dir, other)
+    dm = json.loads((other / "manifest.json").read_text())
+    dm["splits"]["train"]["shards"][0]["sha256"] = "0" * 64
+    (other / "manifest.json").write_text(json.dumps(dm))
+    rec["dataset"] = {"path": str(other)}
+    (a / RUN_RECORD).write_text(json.dumps(rec))
+    with pytest.raises(InputError, match="different dataset.*pass --data"):
+        artifact_dataset(a, read_manifest(a))
+    assert artifact_dataset(a, read_manifest(a), dataset_dir) == dataset_dir    # --data overrides
+
+
+def test_a_checkpoint_whose_dataset_moved_is_refused_naming_it(student10, tmp_path, capsys):
+    s = tmp_path / "model"
+    shutil.copytree(student10, s)
+    meta = json.loads((s / "checkpoint.json").read_text())
+    meta["dataset"]["path"] = str(tmp_path / "moved")
+    (s / "checkpoint.json").write_text(json.dumps(meta))
+    rc, err = _main(capsys, "quantize", "--student", s, "--out", tmp_path / "q", "--quiet")
+    assert rc == 2 and "checkpoint.json" in err and "moved" in err and "pass --data" in err
+
+
+# ---- fault 7: reproducibility ---------------------------------------------------------------------------
+def _run_in(root: Path, dataset_dir: Path, teacher: Path) -> Path:
+    """The stages' outputs as a run in directory `root` would hold them: the dataset as built there
+    (its manifest names that run's logs directory, so its file hash differs per directory), the
+    teacher's checkpoint recording that dataset (path, hashes), then quantize and export for real."""
+    from toolchain.provenance import dataset_record
+
+    shutil.copytree(dataset_dir, root / "dataset")
+    dm = json.loads((root / "dataset" / "manifest.json").read_text())
+    dm["logs_dir"] = str(root / "logs")
+    (root / "dataset" / "manifest.json").write_text(json.dumps(dm, indent=2, sort_keys=True) + "\n")
+    shutil.copytree(teacher, root / "teacher" / "model")
+    meta = json.loads((root / "teacher" / "model" / "checkpoint.json").read_text())
+    meta["dataset"] = dataset_record(root / "dataset")
+    (root / "teacher" / "model" / "checkpoint.json").write_text(json.dumps(meta))
+    quantize(root / "teacher" / "model", None, root / "q", replace(TINY, calib_scenes=2, report_scenes=1), quiet=True)
+    export(root / "q", root / "art", quiet=True)
+    return root / "art"
+
+
+def test_the_same_inputs_in_two_directories_give_the_same_manifest_digest(dataset_dir, smoke_run, tmp_path):
+    a = _run_in(tmp_path / "one", dataset_dir, smoke_run[0] / "model")
+    b = _run_in(tmp_path / "elsewhere" / "two", dataset_dir, smoke_run[0] / "model")
+    assert (tmp_path / "one" / "dataset" / "manifest.json").read_bytes() != (tmp_path / "elsewhere" / "two" / "dataset" / "manifest.json").read_bytes()
+    ma, mb = read_manifest(a), read_manifest(b)
+    assert ma["files"] == mb["files"]                                   # weights, programs, report: byte for byte
+    assert ma["manifest_sha256"] == mb["manifest_sha256"]
+    assert str(tmp_path) not in (a / "manifest.json").read_text()
+    ra, rb = json.loads((a / RUN_RECORD).read_text()), json.loads((b / RUN_RECORD).read_text())
+    assert ra["dataset"]["path"] != rb["dataset"]["path"]              # the paths live in the unhashed run record
+    assert artifact_dataset(b, mb).resolve() == (tmp_path / "elsewhere" / "two" / "dataset").resolve()
