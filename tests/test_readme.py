@@ -65,3 +65,20 @@ def test_every_readme_command_runs_verbatim_after_make_run(after_make_run):
     for p in ("plans_normal.mcap", "evaluate/evaluation.json", "validate-quick/report.json", "baseline.json",
               "gates-quick/junit.xml", "viz-again/planner.rrd", "deployable-again/manifest.json"):
         assert (run / p).is_file(), p
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_the_smoke_pipeline_in_another_directory_gives_the_same_manifest_digest(after_make_run, tmp_path):
+    """The artifact's digest is a function of its inputs, not of where or when it was built: the same
+    preset run from scratch in another directory (another absolute path, another clock) exports a
+    deployable with the same manifest digest and byte-identical files."""
+    import json
+
+    r = subprocess.run([sys.executable, "-m", "toolchain.cli", "pipeline", "--preset", "smoke", "--out", str(tmp_path / "elsewhere"),
+                        "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr          # 1: the smoke model fails the default gates, by design
+    a = json.loads((after_make_run / "runs/default/deployable/manifest.json").read_text())
+    b = json.loads((tmp_path / "elsewhere/deployable/manifest.json").read_text())
+    assert a["manifest_sha256"] == b["manifest_sha256"]
+    assert a["files"] == b["files"]
