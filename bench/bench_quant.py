@@ -1,7 +1,7 @@
 """INT8 deployable vs FP32 on this CPU, side by side in one run (results in the README):
 
-    python bench/bench_quant.py --artifact runs/default/deployable --student runs/default/student/model \
-        --teacher runs/default/teacher/model
+    python bench/bench_quant.py --artifact runs/default/deployable --student runs/default/stages/distill/out/model \
+        --teacher runs/default/stages/teacher/out/model
 
 1. One denoiser step (K = 16 candidates, 1 and 16 scenes): the FP32 student as trained; the FP32
    deployable graph (the same restructured step, every layer FP32: what the restructuring alone
@@ -57,9 +57,9 @@ def interleaved(fns: dict, repeats: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--artifact", default="runs/default/deployable")
-    ap.add_argument("--student", default="runs/default/student/model")
-    ap.add_argument("--teacher", default="runs/default/teacher/model")
-    ap.add_argument("--data", default="data/default/dataset")
+    ap.add_argument("--student", default="runs/default/stages/distill/out/model")
+    ap.add_argument("--teacher", default="runs/default/stages/teacher/out/model")
+    ap.add_argument("--data", default="runs/default/stages/data/out/dataset")
     ap.add_argument("--repeats", type=int, default=50)
     ap.add_argument("--plan-repeats", type=int, default=10)
     ap.add_argument("--ddpm-repeats", type=int, default=3)

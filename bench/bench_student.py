@@ -1,7 +1,7 @@
 """Teacher vs student planning latency on this machine, side by side in one run (results in the
 README):
 
-    python bench/bench_student.py --teacher runs/default/teacher/model --student runs/default/student/model
+    python bench/bench_student.py --teacher runs/default/stages/teacher/out/model --student runs/default/stages/distill/out/model
 
 One planning call = encoder once + DDIM-15 denoising of K = 16 candidates with dynamic guidance,
 feasibility and selection, for 1 scene and for a batch of 16 scenes. The two models alternate
@@ -31,9 +31,9 @@ MACHINE = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_co
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--teacher", default="runs/default/teacher/model")
-    ap.add_argument("--student", default="runs/default/student/model")
-    ap.add_argument("--data", default="data/default/dataset")
+    ap.add_argument("--teacher", default="runs/default/stages/teacher/out/model")
+    ap.add_argument("--student", default="runs/default/stages/distill/out/model")
+    ap.add_argument("--data", default="runs/default/stages/data/out/dataset")
     ap.add_argument("--repeats", type=int, default=20)
     a = ap.parse_args()
     torch.set_grad_enabled(False)

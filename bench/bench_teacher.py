@@ -125,7 +125,7 @@ def main() -> None:
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=("train", "plan", "memory"))
-    ap.add_argument("--data", default="data/default/dataset")
+    ap.add_argument("--data", default="runs/default/stages/data/out/dataset")
     ap.add_argument("--model", default=None)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=20)

@@ -2,9 +2,9 @@
 release gates catch it: every INT8 weight of the denoiser gets integer noise, then quant.json's
 hashes are rewritten so `sddt export` and the loader accept it.
 
-    python bench/break_artifact.py --quantized runs/default/quantized --out runs/broken/quantized --noise 40
+    python bench/break_artifact.py --quantized runs/default/stages/quantize/out --out runs/broken/quantized --noise 40
     sddt export --quantized runs/broken/quantized --out runs/broken/deployable
-    sddt validate --artifact runs/broken/deployable --teacher runs/default/teacher/model --out runs/broken/validate
+    sddt validate --artifact runs/broken/deployable --teacher runs/default/stages/teacher/out/model --out runs/broken/validate
     sddt gate --report runs/broken/validate/report.json --out runs/broken/gates     # exit 1, naming the gates
 """
 

@@ -39,8 +39,8 @@ def parse_variant(text: str, base: dict | None = None) -> QuantConfig:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("variants", nargs="+", help="QuantConfig overrides, TOML key=value pairs separated by commas")
-    ap.add_argument("--student", default="runs/default/student/model")
-    ap.add_argument("--data", default="data/default/dataset")
+    ap.add_argument("--student", default="runs/default/stages/distill/out/model")
+    ap.add_argument("--data", default="runs/default/stages/data/out/dataset")
     ap.add_argument("--calib-scenes", type=int, default=64)
     ap.add_argument("--scenes", type=int, default=48)
     a = ap.parse_args()

@@ -47,7 +47,7 @@ def lane_distance(xy: torch.Tensor, lanes: torch.Tensor, valid: torch.Tensor) ->
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True)
-    ap.add_argument("--data", default="data/default/dataset")
+    ap.add_argument("--data", default="runs/default/stages/data/out/dataset")
     ap.add_argument("--split", default="val")
     ap.add_argument("--scenes", type=int, default=240)
     ap.add_argument("--batch", type=int, default=16)

@@ -49,7 +49,7 @@ from quant.modules import Int8Linear
 from quant.policy import PrecisionPolicy, default_policy
 from teacher.config import ModelConfig
 from toolchain import __version__, safetensors_io, strict_json
-from toolchain.atomic import atomic_dir, atomic_file, sha256_file, write_json
+from toolchain.atomic import atomic_dir, refuse_foreign, atomic_file, sha256_file, write_json
 from toolchain.dataset.loader import DriveDataset, read_normalization
 from toolchain.diffusion.samplers import ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
@@ -64,6 +64,8 @@ ENCODER_INPUTS = ("style", "ego_hist", "ego_hist_mask", "agents", "agents_mask",
 COND_KEYS = ("z", "z_valid", "z_pool", "style_emb", "route_emb")
 ARTIFACT_FILES = ("weights.safetensors", "encoder.pt2", "denoiser_step.pt2", "quantize_report.json")
 RUN_RECORD = "run.json"       # unhashed: created time, source paths, timings (the digest is a function of the inputs)
+QUANT_FILES = ("quant.json", "quantized.safetensors", "report.json", "report.md")
+DEPLOYABLE_ENTRIES = ARTIFACT_FILES + ("manifest.json", RUN_RECORD)
 RUN_ONLY_REPORT_KEYS = ("wall_s", "student")   # quantize report keys that go to the run record, not the artifact
 
 
@@ -139,6 +141,7 @@ def quantize(student_path: str | Path, data_dir: str | Path | None, out_dir: str
     from teacher.train import load_model
     from toolchain.checkpoint import resolve
 
+    refuse_foreign(out_dir, QUANT_FILES, "`sddt quantize`")        # before the work, not after it
     t0 = time.perf_counter()
     student_path = resolve(student_path)
     student, smeta = load_model(student_path, kinds=("sdd-student", "sdd-teacher"))
@@ -177,7 +180,7 @@ def quantize(student_path: str | Path, data_dir: str | Path | None, out_dir: str
            "student": {"path": str(student_path.resolve()), "checkpoint_json_sha256": sha256_file(student_path / "checkpoint.json")},
            "dataset": {"path": str(Path(data_dir).resolve()), "manifest_sha256": sha256_file(Path(data_dir) / "manifest.json")}}
     out_dir = Path(out_dir)
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, QUANT_FILES, "`sddt quantize`") as tmp:
         safetensors_io.save(tmp / "quantized.safetensors", _tensors_np(packed), {"format": "sddt-quantized"})
         report["wall_s"] = run["wall_s"] = round(time.perf_counter() - t0, 1)
         write_json(tmp / "report.json", report)
@@ -205,8 +208,7 @@ def execution_note() -> dict:
                     "(integer products in float32) for fidelity",
             "fp16": "emulated on CPU (inputs, weights and outputs rounded to FP16, FP32 accumulation) for fidelity; for "
                     "host latency FP16 layers run FP32 arithmetic on their FP16 weights (this CPU has no FP16 GEMM "
-                    "faster than FP32); real FP16 matmuls on CUDA (fp16='native')",
-            "host": platform.processor() or platform.machine()}
+                    "faster than FP32); real FP16 matmuls on CUDA (fp16='native')"}   # the host: in run.json (not hashed)
 
 
 def report_markdown(r: dict) -> str:
@@ -318,6 +320,7 @@ def canonical(obj: dict) -> str:
 
 def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> dict:
     quantized = Path(quantized)
+    refuse_foreign(out_dir, DEPLOYABLE_ENTRIES, "`sddt export`")
     packed, qmeta = load_quantized(quantized)
     model = model_from(qmeta, packed, quantized / "quant.json")
     model.state.count_calls = False
@@ -341,7 +344,7 @@ def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> d
         step_check = float((step_ep.module()(x, t, si, *cond_args) - eps_eager).abs().max())
     export_s = round(time.perf_counter() - t0, 1)
     out_dir = Path(out_dir)
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, DEPLOYABLE_ENTRIES, "`sddt export`") as tmp:
         safetensors_io.save(tmp / "weights.safetensors", _tensors_np(packed), {"format": "sddt-deployable"})
         torch.export.save(enc_ep, str(tmp / "encoder.pt2"))
         torch.export.save(step_ep, str(tmp / "denoiser_step.pt2"))
@@ -387,6 +390,7 @@ def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> d
         write_json(tmp / RUN_RECORD, {
             "kind": "sdd-deployable-run", "note": "not hashed by manifest.json: when and from where this artifact was built",
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "export_s": export_s,
+            "host": platform.processor() or platform.machine(),
             "manifest_sha256": manifest["manifest_sha256"],
             "quantized": {"path": str(quantized.resolve()), "quant_json_sha256": sha256_file(quantized / "quant.json")},
             "quantize": {"wall_s": qreport.get("wall_s"), "created": qrun.get("created")},
@@ -478,7 +482,7 @@ def planner_config(manifest: dict, where):
     from toolchain.planning.selection import SelectionConfig
 
     p = planner_section(manifest, where)
-    return PlannerConfig(num_candidates=p["candidates"], sampler=SamplerSpec("ddim", p["steps"]),
+    return PlannerConfig(num_candidates=p["candidates"], sampler=SamplerSpec("ddim", p["steps"], timesteps=tuple(p["timesteps"])),
                          guidance=GuidanceConfig(mode=p["guidance"]), selection=SelectionConfig(mode=p["selection"]))
 
 

@@ -29,8 +29,10 @@ from toolchain.planning.planner import Planner, PlannerConfig
 from toolchain.progress import Progress
 
 
-def planner_config(cfg: QuantConfig) -> PlannerConfig:
-    return PlannerConfig(num_candidates=cfg.candidates, sampler=SamplerSpec("ddim", cfg.steps or 15, spacing=cfg.spacing or "trailing"),
+def planner_config(cfg: QuantConfig, timesteps: list[int]) -> PlannerConfig:
+    """The deployment loop: DDIM over the stored timesteps (the FP32 student has no list of its own
+    and must sample the same steps as the deployable it is compared with), K, guidance."""
+    return PlannerConfig(num_candidates=cfg.candidates, sampler=SamplerSpec("ddim", len(timesteps), timesteps=tuple(timesteps)),
                          guidance=GuidanceConfig(mode=cfg.guidance))
 
 
@@ -72,12 +74,12 @@ def calibrate(student, norm: dict, policy: PrecisionPolicy, schedule: NoiseSched
     prog = Progress(passes * len(idx), "calibrate", unit="scenes", quiet=quiet)
     if cfg.smooth_alpha > 0:    # pass 1: per-channel input maxima for the SmoothQuant factors
         model.state.observers = {n: ActivationObserver("minmax") for n in int8}
-        plan_scenes(model, schedule, planner_config(cfg), ds, idx, cfg.calib_batch, cfg.seed, prog)
+        plan_scenes(model, schedule, planner_config(cfg, timesteps), ds, idx, cfg.calib_batch, cfg.seed, prog)
         smooth = {n: smoothing(o.channel_amax, mods[n].weight, cfg.smooth_alpha) for n, o in model.state.observers.items()}
         model.state.observe_smooth = smooth
     observers = {n: ActivationObserver(cfg.observer_for(layer_kind(n)), cfg.samples_per_step, cfg.percentile) for n in int8}
     model.state.observers = observers
-    plan_scenes(model, schedule, planner_config(cfg), ds, idx, cfg.calib_batch, cfg.seed, prog)
+    plan_scenes(model, schedule, planner_config(cfg, timesteps), ds, idx, cfg.calib_batch, cfg.seed, prog)
     prog.close()
     qparams, layers = {}, {}
     for n in int8:
@@ -114,7 +116,7 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
                 timesteps: list[int], quiet: bool = False) -> tuple[PrecisionPolicy, dict]:
     """-> (the policy after the FP16 fallback, the analysis)."""
     idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
-    pcfg = planner_config(cfg)
+    pcfg = planner_config(cfg, timesteps)
     int8 = policy.names("int8")
     fp32 = default_policy(student, all_fp32=True)
     prog = Progress(len(idx) * (len(int8) + 3), "sensitivity", unit="plans", quiet=quiet)
@@ -158,7 +160,7 @@ def fidelity(student, deploy: DeployModel, schedule: NoiseSchedule, ds, cfg: Qua
     """The deployable (emulated path, then the integer path) against the FP32 student on `scenes`
     val scenes, same noise: ADE / FDE of the selected plan and the integer-vs-emulated difference."""
     idx = np.unique(np.linspace(0, len(ds) - 1, min(scenes, len(ds))).astype(np.int64))
-    pcfg = planner_config(cfg)
+    pcfg = planner_config(cfg, deploy.timesteps)
     prog = Progress(3 * len(idx), "fidelity", unit="plans", quiet=quiet)
     ref = plan_scenes(student, schedule, pcfg, ds, idx, cfg.calib_batch, seed, prog)
     modes = (deploy.state.int8_kernel, deploy.state.fp16)

@@ -281,6 +281,11 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
     dev, dist_info = setup_device(device)
     if cfg.batch_size % dist_info.world:
         raise InputError(None, f"batch_size {cfg.batch_size} is not divisible by {dist_info.world} processes")
+    if dist_info.main:    # before the teacher pool, not after the training
+        from toolchain.atomic import refuse_foreign
+        from toolchain.checkpoint import CHECKPOINT_ENTRIES
+
+        refuse_foreign(Path(out_dir) / "model", CHECKPOINT_ENTRIES, "`sddt distill`")
     teacher, tmeta = load_model(teacher_dir, device=dev, kinds=("sdd-teacher",))
     for p in teacher.parameters():
         p.requires_grad_(False)

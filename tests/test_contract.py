@@ -222,3 +222,73 @@ def test_the_same_inputs_in_two_directories_give_the_same_manifest_digest(datase
     ra, rb = json.loads((a / RUN_RECORD).read_text()), json.loads((b / RUN_RECORD).read_text())
     assert ra["dataset"]["path"] != rb["dataset"]["path"]              # the paths live in the unhashed run record
     assert artifact_dataset(b, mb).resolve() == (tmp_path / "elsewhere" / "two" / "dataset").resolve()
+
+
+# ---- review fixes: outputs never delete what the command did not write; the stored list is sampled ------
+def test_export_and_quantize_refuse_an_out_dir_holding_other_files(art, smoke_run, tmp_path, capsys):
+    out, _, _ = smoke_run
+    q = art.parent / "q"
+    for argv, what in ((("export", "--quantized", q), "sddt export"), (("quantize", "--student", out / "model"), "sddt quantize")):
+        d = tmp_path / what.replace(" ", "_")
+        d.mkdir()
+        (d / "notes.txt").write_text("mine")
+        (d / ".git").mkdir()
+        rc, err = _main(capsys, *argv, "--out", d, "--quiet")
+        assert rc == 2 and len(err.splitlines()) == 1 and str(d) in err and "notes.txt" in err and what in err
+        assert (d / "notes.txt").read_text() == "mine" and (d / ".git").is_dir()
+    # its own earlier output is replaced as before
+    again = _copy(art, tmp_path)
+    rc, err = _main(capsys, "export", "--quantized", q, "--out", again, "--quiet")
+    assert rc == 0, err
+    assert read_manifest(again)["manifest_sha256"] == read_manifest(art)["manifest_sha256"]
+
+
+def test_training_refuses_a_model_dir_holding_other_files_before_it_trains(smoke_run, dataset_dir, tmp_path, capsys, monkeypatch):
+    import toolchain.training as training
+
+    out, _, _ = smoke_run
+    (tmp_path / "run" / "model").mkdir(parents=True)
+    (tmp_path / "run" / "model" / "weights-i-keep.bin").write_bytes(b"x")
+    monkeypatch.setattr(training.torch.optim, "AdamW", None)       # training must not even start
+    rc, err = _main(capsys, "train-teacher", "--data", dataset_dir, "--out", tmp_path / "run", "--preset", "smoke", "--quiet")
+    assert rc == 2 and "weights-i-keep.bin" in err and len(err.splitlines()) == 1
+    rc, err = _main(capsys, "distill", "--teacher", out / "model", "--data", dataset_dir, "--out", tmp_path / "run",
+                    "--preset", "smoke", "--quiet")
+    assert rc == 2 and "weights-i-keep.bin" in err
+    assert (tmp_path / "run" / "model" / "weights-i-keep.bin").read_bytes() == b"x"
+
+
+def test_the_stored_timesteps_are_sampled_not_a_recomputed_spacing(art, student10, tmp_path):
+    from argparse import Namespace
+
+    from teacher.train import load_model
+
+    m = read_manifest(art)
+    leading = ddim_timesteps(1000, len(m["timesteps"]), "leading")
+    assert leading != m["timesteps"]
+    m["timesteps"] = m["planner"]["timesteps"] = leading
+    assert planner_config(m, "x").sampler.build(_schedule(m)).timesteps == leading
+    # a student's own deployment list (leading spacing) is what it plans with by default
+    s = tmp_path / "student"
+    shutil.copytree(student10, s)
+    meta = json.loads((s / "checkpoint.json").read_text())
+    meta["deploy"] = {"sampler": "ddim", "steps": 10, "spacing": "leading", "timesteps": ddim_timesteps(1000, 10, "leading")}
+    (s / "checkpoint.json").write_text(json.dumps(meta))
+    model, smeta = load_model(s)
+    args = Namespace(sampler=None, steps=None, candidates=None, guidance=None, selection=None)
+    assert cli._planner_from_args(args, model, smeta).make_sampler().timesteps == ddim_timesteps(1000, 10, "leading")
+    # beside an artifact, a model plans the artifact's list
+    cli._artifact_defaults(args, [art])
+    assert cli._planner_from_args(args, model, smeta).make_sampler().timesteps == read_manifest(art)["timesteps"]
+
+
+def _schedule(manifest):
+    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+
+    return NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
+
+
+def test_the_hashed_manifest_does_not_name_the_machine(art):
+    m = read_manifest(art)
+    assert "host" not in m["execution"] and "host" not in json.loads((art / "quantize_report.json").read_text())["execution"]
+    assert json.loads((art / RUN_RECORD).read_text())["host"]

@@ -92,6 +92,29 @@ def test_build_refuses_a_foreign_out_dir_and_force_keeps_its_files(capsys, one_l
     assert (own / "manifest.json").read_bytes() != before and sorted(p.name for p in own.iterdir()) == ["manifest.json", "normalization.json", "test", "train", "val"]
 
 
+def test_build_counts_hidden_entries_and_force_never_replaces_a_users_split_dir(capsys, one_log, tmp_path):
+    logs = _logs(one_log, tmp_path)
+    split = ("--val-fraction", "0", "--test-fraction", "0")
+    hidden = tmp_path / "hidden"
+    (hidden / ".git").mkdir(parents=True)
+    (hidden / ".git" / "HEAD").write_text("ref")
+    code, _, err = run(capsys, "data", "build", logs, "--out", hidden, "--quiet", *split)
+    assert code == 2 and ".git" in one_error_line(err)
+    assert (hidden / ".git" / "HEAD").read_text() == "ref"
+    theirs = tmp_path / "theirs"
+    (theirs / "train").mkdir(parents=True)
+    (theirs / "train" / "photo.jpg").write_bytes(b"jpg")
+    code, _, err = run(capsys, "data", "build", logs, "--out", theirs, "--quiet", "--force", *split)
+    assert code == 2 and "train" in one_error_line(err)
+    assert (theirs / "train" / "photo.jpg").read_bytes() == b"jpg"
+    # beside a hidden entry, our own dataset is replaced with --force and the entry kept
+    code, _, err = run(capsys, "data", "build", logs, "--out", hidden, "--quiet", "--force", *split)
+    assert code == 0, err
+    code, _, err = run(capsys, "data", "build", logs, "--out", hidden, "--quiet", "--force", "--split-seed", "1", *split)
+    assert code == 0, err
+    assert (hidden / ".git" / "HEAD").read_text() == "ref" and (hidden / "manifest.json").is_file()
+
+
 def test_synth_refuses_a_dir_of_other_logs(capsys, one_log, tmp_path):
     d = tmp_path / "logs"
     d.mkdir()

@@ -16,6 +16,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+from toolchain.errors import InputError
+
 
 @contextlib.contextmanager
 def atomic_file(path: str | Path, mode: str = "wb") -> Iterator[Any]:
@@ -56,14 +58,44 @@ def write_json(path: str | Path, obj: Any) -> None:
         f.write(text)
 
 
+def _ours_temporary(name: str) -> bool:
+    """A temporary atomic_file / atomic_dir leaves behind when killed: `.NAME.XXXX.partial`."""
+    return name.startswith(".") and name.endswith(".partial")
+
+
+def foreign_entries(path: str | Path, owned=()) -> list[str]:
+    """The entries of directory `path` that are not in `owned` (hidden ones count: `.git`, `.env`;
+    only our own killed temporaries are skipped), sorted; [] for a missing directory."""
+    path = Path(path)
+    if not path.is_dir():
+        return []
+    return sorted(p.name for p in path.iterdir() if p.name not in owned and not _ours_temporary(p.name))
+
+
+def refuse_foreign(path: str | Path, owned, what: str) -> None:
+    """An output directory may be replaced whole only when it is absent, empty, or holds nothing but
+    the entries `owned` (what the command `what` writes there); anything else is refused with one
+    line, never deleted."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(path, "exists and is not a directory")
+    foreign = foreign_entries(path, owned)
+    if foreign:
+        raise InputError(path, f"holds {', '.join(foreign[:3])}{' ...' if len(foreign) > 3 else ''}, which {what} did not "
+                               "write: it would be deleted; choose another output directory or remove it")
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | Path) -> Iterator[Path]:
+def atomic_dir(path: str | Path, owned=None, what: str = "this command") -> Iterator[Path]:
     """Build a directory under a temporary name; on success swap it in place of `path`.
 
     An existing `path` is only removed after the new directory is complete, so a failure at any
-    point leaves the previous output as it was.
+    point leaves the previous output as it was. With `owned` (the names the command writes), an
+    existing `path` holding anything else is refused before any work (`refuse_foreign`).
     """
     path = Path(path)
+    if owned is not None:
+        refuse_foreign(path, owned, what)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes 0700; give the usual permissions

@@ -21,6 +21,7 @@ from toolchain.atomic import atomic_dir, sha256_file, write_json
 from toolchain.errors import InputError
 
 CHECKPOINT_VERSION = "1"
+CHECKPOINT_ENTRIES = ("checkpoint.json", "model.safetensors", "train_state.safetensors")   # all a checkpoint holds
 
 
 def state_to_numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -30,7 +31,8 @@ def state_to_numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
 def save_checkpoint(path: str | Path, meta: dict, tensors: dict[str, dict[str, torch.Tensor]]) -> Path:
     """Write a checkpoint directory atomically. `tensors` maps file stem -> state dict."""
     path = Path(path)
-    with atomic_dir(path) as tmp:
+    owned = CHECKPOINT_ENTRIES + tuple(f"{stem}.safetensors" for stem in tensors)
+    with atomic_dir(path, owned, "a checkpoint save") as tmp:
         files = {}
         for stem, state in tensors.items():
             name = f"{stem}.safetensors"

@@ -368,12 +368,18 @@ def _planner_from_args(args, model, meta):
             raise InputError(None, str(e)) from None
         return Planner(model, schedule, cfg)
     defaults = getattr(args, "planner_defaults", None) or PLANNER_DEFAULTS
-    opt = {k: (getattr(args, k, None) if getattr(args, k, None) is not None else v) for k, v in defaults.items() if k != "steps"}
+    opt = {k: (getattr(args, k, None) if getattr(args, k, None) is not None else v) for k, v in defaults.items()
+           if k not in ("steps", "timesteps")}
     try:
         dep = meta.get("deploy") if isinstance(meta.get("deploy"), dict) else {}
-        ddim_default = defaults.get("steps") or (dep.get("steps") if isinstance(dep.get("steps"), int) else 15)
-        steps = args.steps if args.steps is not None else (1000 if opt["sampler"] == "ddpm" else ddim_default)
-        cfg = PlannerConfig(num_candidates=opt["candidates"], sampler=SamplerSpec(opt["sampler"], steps),
+        # DDIM without --steps: the artifact's stored list beside an --artifact, else a student's own
+        # deployment list, else DDIM-15 trailing; --steps N: N steps, trailing
+        stored = defaults.get("timesteps") or (dep.get("timesteps") if isinstance(dep.get("timesteps"), list) else None)
+        use_stored = opt["sampler"] == "ddim" and args.steps is None and stored
+        steps = (len(stored) if use_stored else args.steps if args.steps is not None
+                 else 1000 if opt["sampler"] == "ddpm" else 15)
+        cfg = PlannerConfig(num_candidates=opt["candidates"],
+                            sampler=SamplerSpec(opt["sampler"], steps, timesteps=tuple(stored) if use_stored else None),
                             guidance=GuidanceConfig(mode=opt["guidance"]), selection=SelectionConfig(mode=opt["selection"]))
         schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
     except (ValueError, TypeError) as e:
@@ -388,7 +394,7 @@ def _artifact_defaults(args, artifacts) -> None:
         from quant.artifact import planner_section, read_manifest
 
         p = planner_section(read_manifest(artifacts[0]), Path(artifacts[0]) / "manifest.json")
-        args.planner_defaults = {k: p[k] for k in ("sampler", "steps", "candidates", "guidance", "selection")}
+        args.planner_defaults = {k: p[k] for k in ("sampler", "steps", "candidates", "guidance", "selection", "timesteps")}
 
 
 def _load_deployable(args, path):

@@ -27,11 +27,11 @@ class _Refused(ValueError):
 
 
 def _pairs(pairs):
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise _Refused(f"key {k!r} appears twice in one object")
-        out[k] = v
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise _Refused(f"key {dup!r} appears twice in one object")
     return out
 
 
@@ -55,6 +55,10 @@ def _int(text):
     return v
 
 
+# the parser hooks, for callers with a fast path of their own (the drive-log reader)
+HOOKS = {"object_pairs_hook": _pairs, "parse_constant": _constant, "parse_float": _float, "parse_int": _int}
+
+
 def _too_deep(obj: Any, max_depth: int) -> bool:
     """Container depth of a parsed value, walked iteratively."""
     stack = [(obj, 1)]
@@ -75,7 +79,7 @@ def loads(data: str | bytes, where: str | Path | None, what: str = "JSON", max_d
         except UnicodeDecodeError as e:
             raise InputError(where, f"is not valid {what} (not UTF-8: {e.reason} at byte {e.start})") from None
     try:
-        obj = json.loads(data, object_pairs_hook=_pairs, parse_constant=_constant, parse_float=_float, parse_int=_int)
+        obj = json.loads(data, **HOOKS)
     except _Refused as e:
         raise InputError(where, f"is not valid {what} ({e})") from None
     except RecursionError:

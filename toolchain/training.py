@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from toolchain.atomic import write_json
-from toolchain.checkpoint import load_into, load_tensors, read_meta, save_checkpoint
+from toolchain.atomic import refuse_foreign, write_json
+from toolchain.checkpoint import CHECKPOINT_ENTRIES, load_into, load_tensors, read_meta, save_checkpoint
 from toolchain.errors import InputError
 from toolchain.progress import Progress
 
@@ -136,6 +136,8 @@ def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable
     in OUT/model. `meta` is the checkpoint's JSON (kind, configs, normalisation, ...); a resumed run
     must agree with it on `resume_keys`."""
     out = Path(out)
+    if dist_info.main:     # OUT/model is replaced at the end: refuse now, not after the training, if it holds other files
+        refuse_foreign(out / "model", CHECKPOINT_ENTRIES, f"`sddt {'distill' if label == 'distill' else 'train-teacher'}`")
     ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
     named = list(model.named_parameters()) + ([] if aux is None else [(f"aux.{n}", p) for n, p in aux.named_parameters()])
     params = [p for _, p in named]

@@ -85,6 +85,23 @@ def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
     return out
 
 
+def _check_splits(data_dir: Path, closed_loop: bool, features: dict | None = None) -> None:
+    """Validate needs val scenes (open loop) and, for the closed loop, test logs, cut with the
+    artifact's feature settings: refused before any work."""
+    from toolchain.dataset.loader import read_manifest
+    from toolchain.evaluation.evaluate import check_features
+
+    dm = read_manifest(data_dir)
+    if features is not None:
+        from types import SimpleNamespace
+
+        check_features(data_dir, dm["config"]["features"], {"deployable": SimpleNamespace(features=features)})
+    if dm["splits"]["val"]["samples"] == 0:
+        raise InputError(data_dir, "the val split is empty: validate needs val scenes for the open-loop fidelity")
+    if closed_loop and not any(s.get("split") == "test" for s in dm["sources"]):
+        raise InputError(data_dir, "the test split has no logs: the closed loop needs them (or --no-closed-loop)")
+
+
 def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, out: Path, student_path: Path | None = None,
              scenes: int = 32, runs: int = 20, closed_loop: bool = True, per_log: int = 2, duration: float = 15.0,
              quiet: bool = False, seed: int = 0, host_profile: str | Path | None = None) -> dict:
@@ -102,13 +119,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     if Path(out).exists() and not Path(out).is_dir():  # every input checked before the work (minutes of it)
         raise InputError(out, "exists and is not a directory (--out names the report directory)")
     if data_dir is not None:
-        from toolchain.dataset.loader import read_manifest
-
-        dm = read_manifest(data_dir)
-        if dm["splits"]["val"]["samples"] == 0:
-            raise InputError(data_dir, "the val split is empty: validate needs val scenes for the open-loop fidelity")
-        if closed_loop and not any(s.get("split") == "test" for s in dm["sources"]):
-            raise InputError(data_dir, "the test split has no logs: the closed loop needs them (or --no-closed-loop)")
+        _check_splits(data_dir, closed_loop)
     if student_path is not None:
         load_model(student_path, kinds=("sdd-student",))
     deploy, manifest = load_artifact(artifact, int8_kernel="int", fp16="emulate")
@@ -117,12 +128,8 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     if tmeta["normalization"] != manifest["normalization"]:
         raise InputError(teacher_path, "the teacher's normalisation statistics differ from the artifact's: not its teacher")
     if data_dir is None:                               # the dataset the artifact records, verified by its content hash
-        from toolchain.dataset.loader import read_manifest
-
         data_dir = artifact_dataset(artifact, manifest)
-        dm = read_manifest(data_dir)
-        if dm["splits"]["val"]["samples"] == 0 or (closed_loop and dm["splits"]["test"]["samples"] == 0):
-            raise InputError(data_dir, "the val or test split is empty: validate needs val scenes (and test scenes for the closed loop)")
+    _check_splits(data_dir, closed_loop, manifest["features"])
     schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
     # K, sampler, guidance and selection: the manifest's planner section (K is the programs' static shape)
     pcfg = planner_config(manifest, Path(artifact) / "manifest.json")

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from toolchain import __version__
-from toolchain.atomic import atomic_dir, is_within, sha256_file, write_json
+from toolchain.atomic import atomic_dir, foreign_entries, is_within, sha256_file, write_json
 from toolchain.dataset.features import FeatureConfig, SampleExtractor, empty_sample, sample_frames
 from toolchain.errors import InputError
 from toolchain.logformat.reader import read_log
@@ -162,16 +162,21 @@ def trajectory_pca(fut: np.ndarray, floor: float = 1e-3) -> dict:
             "std": np.round(np.maximum(np.sqrt(np.maximum(vals, 0.0)), floor), 6).tolist()}
 
 
-def _is_own_dataset(out: Path) -> bool:
-    """`out` holds only a dataset written by `build` (recognised by its manifest.json)."""
+def _manifest_is_ours(out: Path) -> bool:
+    """`out/manifest.json` is a dataset manifest written by `build`."""
     try:
         m = strict_json.load_file(out / "manifest.json")
     except InputError:
         return False
-    if not (isinstance(m, dict) and m.get("dataset_version") == DATASET_VERSION and isinstance(m.get("splits"), dict)
-            and isinstance(m.get("sources"), list)):
+    return bool(isinstance(m, dict) and m.get("dataset_version") == DATASET_VERSION and isinstance(m.get("splits"), dict)
+                and isinstance(m.get("sources"), list))
+
+
+def _is_own_dataset(out: Path) -> bool:
+    """`out` holds only a dataset written by `build` (recognised by its manifest.json)."""
+    if not _manifest_is_ours(out):
         return False
-    return all(p.name in OWN_ENTRIES or p.name.startswith(".") for p in out.iterdir())
+    return not foreign_entries(out, OWN_ENTRIES)     # hidden entries (.git, .env) are not ours either
 
 
 def check_output_dir(out: Path, force: bool = False) -> bool:
@@ -181,10 +186,15 @@ def check_output_dir(out: Path, force: bool = False) -> bool:
         raise InputError(out, "exists and is not a directory")
     if not out.is_dir():
         return True
-    entries = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+    entries = foreign_entries(out)
     if not entries or _is_own_dataset(out):
         return True
     if force:
+        # beside other files: our entries are replaced, so they must be a dataset's of ours, not the user's
+        clash = [n for n in OWN_ENTRIES if (out / n).exists()]
+        if clash and not _manifest_is_ours(out):
+            raise InputError(out, f"holds {', '.join(clash)}, which no dataset manifest of ours lists: --force would replace "
+                                  "them; choose another --out")
         return False
     raise InputError(out, f"is not empty and not a dataset written by `sddt data build` (contains {sorted(entries)[:3]}); "
                           "choose another --out, or pass --force to write the dataset beside those files (they are left alone)")

@@ -157,6 +157,13 @@ class SamplerSpec:
     steps: int = 15
     eta: float = 0.0
     spacing: str = "trailing"
+    timesteps: tuple[int, ...] | None = None    # DDIM: an explicit list (a deployable's or a student's stored one)
+
+    def __post_init__(self):
+        if self.timesteps is not None:
+            object.__setattr__(self, "timesteps", tuple(int(t) for t in self.timesteps))
+            if self.kind != "ddim" or len(self.timesteps) != self.steps:
+                raise ValueError(f"an explicit timestep list is for DDIM with steps = its length ({len(self.timesteps)})")
 
     def build(self, schedule: NoiseSchedule) -> _Sampler:
         if self.kind == "ddpm":
@@ -164,7 +171,7 @@ class SamplerSpec:
             s.set_timesteps()
         elif self.kind == "ddim":
             s = DDIMSampler(schedule, eta=self.eta, spacing=self.spacing)
-            s.set_timesteps(self.steps)
+            s.set_timesteps(self.steps, timesteps=None if self.timesteps is None else list(self.timesteps))
         else:
             raise ValueError(f"unknown sampler {self.kind!r} (choose ddpm or ddim)")
         return s

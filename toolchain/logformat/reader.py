@@ -442,31 +442,6 @@ def _resync(data: bytes, start: int) -> int | None:
 # Decoding
 
 
-def _pairs_no_duplicates(pairs):
-    out = dict(pairs)
-    if len(out) != len(pairs):
-        raise ValueError("duplicate key")
-    return out
-
-
-def _no_constant(name):
-    raise ValueError(name)
-
-
-def _int64(text):
-    v = int(text)
-    if not strict_json.INT64[0] <= v <= strict_json.INT64[1]:
-        raise ValueError(text)
-    return v
-
-
-def _finite(text):
-    v = float(text)
-    if not math.isfinite(v):
-        raise ValueError(text)
-    return v
-
-
 _NOT_STRUCTURE = bytes(sorted(set(range(256)) - set(b'"[]{}')))
 
 
@@ -492,8 +467,7 @@ def _decode(raw: _Raw) -> object:
         text = None
     if text is not None:
         try:
-            obj = json.loads(text, object_pairs_hook=_pairs_no_duplicates, parse_constant=_no_constant,
-                             parse_float=_finite, parse_int=_int64)
+            obj = json.loads(text, **strict_json.HOOKS)
         except (ValueError, RecursionError):
             pass
         else:
