@@ -3,6 +3,7 @@ checked against the reference reader and writer here, damaged files become Input
 
 import json
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -121,3 +122,23 @@ def test_property_round_trip(tmp_path_factory, arr):
     got, _ = safetensors_io.load(path, mmap=False)
     np.testing.assert_array_equal(got["x"], arr)
     assert got["x"].shape == arr.shape
+
+
+def test_files_are_byte_identical_across_processes(tmp_path):
+    """The reference writer keeps metadata in a hash map: with two or more keys its order, and so the
+    file's hash, changed from process to process (a dataset shard's SHA-256 was not a function of
+    its content). Our writer sorts it."""
+    import hashlib
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from toolchain import safetensors_io; safetensors_io.save(sys.argv[1], "
+            "{'b': np.arange(5), 'a': np.ones((2, 3), np.float32)}, {'split': 'val', 'dataset_version': '1', 'x': 'y'})")
+    digests = set()
+    for i in range(6):
+        p = tmp_path / f"{i}.safetensors"
+        subprocess.run([sys.executable, "-c", code, str(p)], check=True, cwd=Path(__file__).resolve().parents[1])
+        digests.add(hashlib.sha256(p.read_bytes()).hexdigest())
+    assert len(digests) == 1
+    arrays, meta = safetensors_io.load(p)
+    assert meta == {"split": "val", "dataset_version": "1", "x": "y"} and arrays["b"].tolist() == [0, 1, 2, 3, 4]

@@ -43,8 +43,27 @@ def save(path: str | Path, tensors: Mapping[str, np.ndarray], metadata: Mapping[
                 raise TypeError(f"metadata value for {k!r} must be str, got {type(v).__name__}")
     arrays = {name: _array(name, v) for name, v in tensors.items()}
     blob = _serialize(arrays, metadata=dict(metadata) if metadata else None)
+    if metadata and len(metadata) > 1:
+        blob = _sorted_metadata(blob)
     with atomic_file(path, "wb") as f:
         f.write(blob)
+
+
+def _sorted_metadata(blob: bytes) -> bytes:
+    """The reference writer keeps `__metadata__` in a hash map, so with more than one key its order
+    (and the file's bytes, and every hash over them) changes from process to process. Put the keys
+    in sorted order; same header length (only the order changes), tensors' entries and bytes as
+    written."""
+    import json
+    import struct
+
+    n = struct.unpack("<Q", blob[:8])[0]
+    header = json.loads(blob[8:8 + n])
+    header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    if len(text) > n:                    # cannot happen for a reordering; keep the reference bytes then
+        return blob
+    return blob[:8] + text + b" " * (n - len(text)) + blob[8 + n:]
 
 
 def load(path: str | Path, mmap: bool = True) -> tuple[dict[str, np.ndarray], dict[str, str]]:
