@@ -72,13 +72,20 @@ def foreign_entries(path: str | Path, owned=()) -> list[str]:
     return sorted(p.name for p in path.iterdir() if p.name not in owned and not _ours_temporary(p.name))
 
 
+def out_dir_or_absent(path: str | Path, holds: str = "") -> Path:
+    """An output directory path: absent or a directory; a regular file there is bad input (checked
+    before any work). `holds`: what goes into it, for the message."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(path, "exists and is not a directory" + (f" (--out names the directory {holds} go to)" if holds else ""))
+    return path
+
+
 def refuse_foreign(path: str | Path, owned, what: str) -> None:
     """An output directory may be replaced whole only when it is absent, empty, or holds nothing but
     the entries `owned` (what the command `what` writes there); anything else is refused with one
     line, never deleted."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise InputError(path, "exists and is not a directory")
+    path = out_dir_or_absent(path)
     foreign = foreign_entries(path, owned)
     if foreign:
         raise InputError(path, f"holds {', '.join(foreign[:3])}{' ...' if len(foreign) > 3 else ''}, which {what} did not "

@@ -164,11 +164,7 @@ def cmd_distill(args) -> int:
     sizes, tcfg, dcfg = load_distill_preset(args.preset, args.config)
     if args.steps is not None:
         tcfg = replace(tcfg, steps=args.steps)
-    if args.data is None:                        # the dataset the teacher's checkpoint records, verified by its content hash
-        from toolchain.checkpoint import read_meta, resolve
-        from toolchain.provenance import checkpoint_dataset
-
-        args.data = checkpoint_dataset(None, resolve(args.teacher), read_meta(args.teacher))
+    args.data = _recorded_dataset(args.data, None, [args.teacher])   # else the teacher's, verified by its content hash
     s = distill(args.teacher, args.data, args.out, sizes, tcfg, dcfg, resume=args.resume, device=args.device,
                 quiet=args.quiet, cache_dir=args.cache)
     if int(os.environ.get("RANK", "0")) != 0:
@@ -479,8 +475,10 @@ def cmd_evaluate(args) -> int:
     from toolchain.evaluation.baselines import ConstantVelocityPlanner, IDMPlanner, LogReplayPlanner, SDDPlannerAdapter
     from toolchain.evaluation.evaluate import evaluate, markdown
 
-    if args.out is not None and args.out.exists() and not args.out.is_dir():   # before the evaluation, not after it
-        raise InputError(args.out, "exists and is not a directory (--out names the directory evaluation.json and evaluation.md go to)")
+    if args.out is not None:                     # before the evaluation, not after it
+        from toolchain.atomic import out_dir_or_absent
+
+        out_dir_or_absent(args.out, "evaluation.json and evaluation.md")
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
     known = {"sdd", "idm", "cv", "replay"}
     bad = [n for n in names if n not in known]

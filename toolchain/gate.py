@@ -29,7 +29,7 @@ import tomllib
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
 
-from toolchain.atomic import atomic_file, write_json
+from toolchain.atomic import atomic_file, out_dir_or_absent, write_json
 from toolchain.errors import InputError
 from toolchain.strict_json import load_file as _load_json
 
@@ -254,10 +254,7 @@ def check_outputs(outputs: list[str | Path], inputs: dict[str, str | Path | None
 
 
 def check_out_dir(out: str | Path) -> Path:
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is not a directory (--out names the directory gates.json, gates.md and junit.xml go to)")
-    return out
+    return out_dir_or_absent(out, "gates.json, gates.md and junit.xml")
 
 
 def write_gate_outputs(out: str | Path, results: list[dict], meta: dict) -> dict:

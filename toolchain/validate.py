@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from toolchain.atomic import atomic_file, finite, write_json
+from toolchain.atomic import atomic_file, finite, out_dir_or_absent, write_json
 from toolchain.errors import InputError
 import torch
 
@@ -116,8 +116,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     load_profile(profile)                              # an unknown target is bad input before any work
     if host_profile is not None:
         load_host_profile(host_profile)                # so is a missing or damaged --host-profile
-    if Path(out).exists() and not Path(out).is_dir():  # every input checked before the work (minutes of it)
-        raise InputError(out, "exists and is not a directory (--out names the report directory)")
+    out_dir_or_absent(out, "the report")             # every input checked before the work (minutes of it)
     if data_dir is not None:
         _check_splits(data_dir, closed_loop)
     if student_path is not None:

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from toolchain import __version__
-from toolchain.atomic import atomic_dir, foreign_entries, is_within, sha256_file, write_json
+from toolchain.atomic import atomic_dir, foreign_entries, is_within, out_dir_or_absent, sha256_file, write_json
 from toolchain.dataset.features import FeatureConfig, SampleExtractor, empty_sample, sample_frames
 from toolchain.errors import InputError
 from toolchain.logformat.reader import read_log
@@ -182,9 +182,7 @@ def _is_own_dataset(out: Path) -> bool:
 def check_output_dir(out: Path, force: bool = False) -> bool:
     """Whether `out` may be replaced whole (absent, empty, or our own dataset); False with `force`
     when it holds other things (the dataset is then written beside them). Else InputError."""
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is not a directory")
-    if not out.is_dir():
+    if not out_dir_or_absent(out).is_dir():
         return True
     entries = foreign_entries(out)
     if not entries or _is_own_dataset(out):

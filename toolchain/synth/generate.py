@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from toolchain import __version__
-from toolchain.atomic import sha256_file, write_json
+from toolchain.atomic import out_dir_or_absent, sha256_file, write_json
 from toolchain import strict_json
 from toolchain.errors import InputError
 from toolchain.logformat.topics import FORMAT_VERSION
@@ -133,9 +133,7 @@ def synth(cfg: SynthConfig, out_dir: str | Path, workers: int | None = None, qui
     synth_manifest.json lists); those logs are replaced. Anything else is refused, unless `force`:
     the logs are then written beside the other files, which are left alone (a file named like a new
     log is overwritten). Only logs an earlier manifest lists are ever deleted."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is not a directory")
+    out = out_dir_or_absent(out_dir)
     previous: set[str] = set()
     if out.is_dir():
         entries = [p.name for p in out.iterdir() if not p.name.startswith(".")]
