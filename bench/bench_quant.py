@@ -80,7 +80,7 @@ def main() -> None:
         b = ds.gather(np.arange(scenes))
         x = torch.randn(scenes * K, student.cfg.future, 2, generator=torch.Generator().manual_seed(0))
         t = torch.full((scenes * K,), t_mid, dtype=torch.long)
-        conds = {n: m.repeat_cond(m.encode(b), K) for n, m in
+        conds = {n: m.prepare(m.encode(b), K) for n, m in
                  (("fp32_student", student), ("fp32_graph", graph32), ("int8", deploy), ("int8_emulated", emulated))}
         models = {"fp32_student": student, "fp32_graph": graph32, "int8": deploy, "int8_emulated": emulated}
         med = interleaved({n: (lambda m=m, c=conds[n]: m.eps(x, t, c)) for n, m in models.items()}, a.repeats)

@@ -60,7 +60,7 @@ def main() -> None:
     for v, cfg in zip(a.variants, cfgs):
         q, _ = calibrate(st, norm, policy, sched, train, cfg, ts, quiet=True)
         dm = DeployModel.from_packed(st.cfg, norm, pack(st, policy, q), policy, ts)
-        c1, c2 = st.repeat_cond(st.encode(b), 16), dm.repeat_cond(dm.encode(b), 16)
+        c1, c2 = st.prepare(st.encode(b), 16), dm.prepare(dm.encode(b), 16)
         errs = {}
         for t in ts[::4]:
             tt = torch.full((x.shape[0],), t)

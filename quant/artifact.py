@@ -34,7 +34,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -290,10 +292,7 @@ class DenoiserStepProgram(torch.nn.Module):
 
     def forward(self, x_t, t, step_index, *cond):
         cond = dict(zip(COND_KEYS, cond))
-        self.m.state.step = -1
-        prep = self.m.denoiser.prepare(cond)
-        self.m.state.step = step_index
-        return self.m.denoiser.step(x_t, t, prep, self.k)
+        return self.m.eps(x_t, t, self.m.prepare(cond, self.k), step=step_index)
 
 
 def example_batch(cfg: ModelConfig) -> dict[str, torch.Tensor]:
@@ -318,7 +317,29 @@ def canonical(obj: dict) -> str:
     return json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
 
-def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> dict:
+def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False, runtime: bool = True) -> dict:
+    """Write the deployable artifact; then (runtime) compile its CPU planning runtime into the
+    cache (`cpu_runtime`), so no later command pays that compile."""
+    s = _export(quantized, out_dir, quiet)
+    if runtime:
+        t0 = time.perf_counter()
+        model, manifest = load_artifact(out_dir, int8_kernel="int", fp16="emulate")
+        _, rec = cpu_runtime(manifest, model, default_planner(model, manifest), progress=None if quiet else
+                             (lambda name: print(f"export: compiling the CPU runtime, stage {name}", flush=True)))
+        s["runtime"] = {"key": runtime_key(manifest, model), "build_s": rec.get("build_s"), "sha256": rec["sha256"],
+                        "wall_s": round(time.perf_counter() - t0, 1)}
+    return s
+
+
+def default_planner(model: DeployModel, manifest: dict, engine: str = "eager", runtime=None):
+    """The deployable's planner from its manifest alone (sampler, timesteps, K, guidance, selection)."""
+    from toolchain.planning.planner import Planner
+
+    return Planner(model, NoiseSchedule(ScheduleConfig(**manifest["schedule"])),
+                   planner_config(manifest, "the artifact's manifest.json"), engine=engine, runtime=runtime)
+
+
+def _export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> dict:
     quantized = Path(quantized)
     refuse_foreign(out_dir, DEPLOYABLE_ENTRIES, "`sddt export`")
     packed, qmeta = load_quantized(quantized)
@@ -524,6 +545,69 @@ def load_artifact(path: str | Path, int8_kernel: str = "emulate", fp16: str = "e
     packed = {k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}
     model = model_from(manifest, packed, path / "manifest.json", int8_kernel, fp16)
     return model.to(device), manifest
+
+
+# ---- the compiled CPU runtime (AOTInductor), a cached build product of an artifact on a host --------
+RUNTIME_FILE, RUNTIME_RECORD = "runtime.pt2", "runtime.json"
+
+
+def _host_isa() -> str:
+    try:
+        from torch._inductor.cpu_vec_isa import pick_vec_isa
+        return "_".join(str(pick_vec_isa()).split()) or "scalar"
+    except Exception:  # noqa: BLE001 - an unknown ISA is a key, not an error
+        return "unknown"
+
+
+def runtime_key(manifest: dict, model: DeployModel) -> str:
+    """What the compiled runtime depends on: the artifact (its digest), the run-time modes of its
+    layers, the torch that compiled it and this CPU's vector ISA."""
+    st = model.state
+    return (f"{manifest['manifest_sha256'][:24]}-{st.int8_kernel}-{st.fp16}-torch{torch.__version__.replace('+', '_')}"
+            f"-{_host_isa()}")
+
+
+def cpu_runtime(manifest: dict, model: DeployModel, planner, build: bool = True, progress=None):
+    """The deployable's planning call as an AOTInductor package, from the cache
+    (`~/.cache/sddt/runtime/<key>/`, key: runtime_key) or built into it once (`sddt export` builds
+    the default one). The package's SHA-256 is recorded beside it and verified on every load; it is
+    not part of the artifact because it is this host's machine code (the artifact is the portable
+    contract, and its digest stays a function of the pipeline's inputs). Returns (runtime, record)."""
+    from toolchain.compile_cache import sddt_cache
+    from toolchain.planning.runtime import B_EXAMPLE, AotiRuntime, build_runtime
+
+    key = runtime_key(manifest, model)
+    d = sddt_cache() / "runtime" / key
+    ex = {k: v.repeat_interleave(B_EXAMPLE, 0).to(next(model.parameters()).device)
+          for k, v in example_batch(model.cfg).items()}
+    if not (d / RUNTIME_RECORD).is_file():
+        if not build:
+            return None, None
+        tmp = d.parent / f".{key}.{os.getpid()}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        try:
+            t0 = time.perf_counter()
+            rec = build_runtime(planner, ex, tmp / RUNTIME_FILE, progress=progress)
+            rec.update({"kind": "sdd-cpu-runtime", "manifest_sha256": manifest["manifest_sha256"],
+                        "sha256": sha256_file(tmp / RUNTIME_FILE), "bytes": (tmp / RUNTIME_FILE).stat().st_size,
+                        "torch": torch.__version__, "isa": _host_isa(), "int8_kernel": model.state.int8_kernel,
+                        "fp16": model.state.fp16, "build_s": round(time.perf_counter() - t0, 1),
+                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+            write_json(tmp / RUNTIME_RECORD, rec)
+            try:
+                tmp.rename(d)
+            except OSError:            # another process built it first: use theirs
+                pass
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    rec = strict_json.load_file(d / RUNTIME_RECORD)
+    f = d / RUNTIME_FILE
+    if not isinstance(rec, dict) or rec.get("manifest_sha256") != manifest["manifest_sha256"]:
+        raise InputError(d / RUNTIME_RECORD, "is not this artifact's runtime record; remove the directory to rebuild it")
+    if not f.is_file() or f.stat().st_size != rec.get("bytes") or sha256_file(f) != rec.get("sha256"):
+        raise InputError(f, "does not match the SHA-256 in its runtime.json (damaged); remove the directory to rebuild it")
+    return AotiRuntime(f, planner, ex), rec
 
 
 def int8_layers(model: DeployModel) -> list[str]:

@@ -44,8 +44,9 @@ def calibration_indices(n_train: int, cfg: QuantConfig) -> np.ndarray:
 @torch.no_grad()
 def plan_scenes(model, schedule: NoiseSchedule, pcfg: PlannerConfig, ds, idx: np.ndarray, batch: int, seed: int,
                 progress: Progress | None = None) -> torch.Tensor:
-    """Selected plans (S, F, 3) for the scenes idx, batch by batch; batch b uses noise seed + b."""
-    planner = Planner(model, schedule, pcfg)
+    """Selected plans (S, F, 3) for the scenes idx, batch by batch; batch b uses noise seed + b.
+    `model` may be a ready Planner (a compiled one: its own config is used)."""
+    planner = model if isinstance(model, Planner) else Planner(model, schedule, pcfg)
     out = []
     for b, lo in enumerate(range(0, len(idx), batch)):
         out.append(planner.plan(ds.gather(idx[lo:lo + batch]), seed=seed + b).plan[..., :2])

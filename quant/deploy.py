@@ -9,26 +9,19 @@ Packed tensor names: an INT8 linear `L` has `L.weight_int8` (int8, N x K), `L.we
 `L.weight` and `L.bias` in that dtype; every other parameter or buffer keeps its state-dict name, in
 FP16 or FP32 as the policy's `params.*` entries say (the normaliser's statistics and kappa: FP32).
 
-The denoiser step is restructured for deployment, exactly equal in real arithmetic to the
-student's forward (tested): work that does not change over the denoising loop is done once per
-planning call (`prepare`: the cross-attention keys and values of z_style, the key mask as an
-additive bias, the scene / style / route conditioning), and work that is the same for the K
-candidates of a scene runs once per scene (the timestep embedding, the adaLN modulation), the
-candidates sharing one copy of z_style instead of K.
+The deployable runs the student's own forward (teacher/denoiser.py's prepare / step split): its
+precision is injected by swapping modules, never by a second copy of the forward.
 """
 
 from __future__ import annotations
 
-import copy
-
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from quant.fakequant import quantize_weight, scale_for
-from quant.modules import DeployAttention, ExecState, Fp16Linear, Fp32Linear, Int8Linear
+from quant.modules import ExecState, Fp16AttentionMatmul, Fp16Linear, Fp32Linear, Int8Linear
 from quant.policy import PrecisionPolicy
-from teacher.attention import NEG, MultiHeadAttention, sinusoidal
+from teacher.attention import AttentionMatmul
 from teacher.config import ModelConfig
 from teacher.model import SDDPlanner
 
@@ -85,17 +78,18 @@ def pack(student: SDDPlanner, policy: PrecisionPolicy, qparams: dict | None = No
     return out
 
 
-def _convert(module: nn.Module, prefix: str, packed: dict, policy: PrecisionPolicy, state: ExecState, observe: set) -> None:
-    """Replace, in place, every nn.Linear and MultiHeadAttention below `module` by deploy layers."""
+def _convert(module: nn.Module, prefix: str, packed: dict, policy: PrecisionPolicy, state: ExecState) -> None:
+    """Swap, in place, every nn.Linear below `module` for the policy's deploy layer and every FP16
+    attention matmul for its FP16 module (NVIDIA modelopt's way: the forward stays the model's own)."""
     for child_name, child in list(module.named_children()):
         name = f"{prefix}{child_name}"
         if isinstance(child, nn.Linear):
             setattr(module, child_name, make_linear(name, packed, policy, state))
-        elif isinstance(child, MultiHeadAttention):
-            projs = [make_linear(f"{name}.{p}", packed, policy, state) for p in ("q_proj", "k_proj", "v_proj", "out_proj")]
-            setattr(module, child_name, DeployAttention(name, state, child.heads, child.dim, *projs, policy[f"{name}.matmul"]))
+        elif isinstance(child, AttentionMatmul):
+            if policy[name] == "fp16":
+                setattr(module, child_name, Fp16AttentionMatmul(name, state, child.dh))
         else:
-            _convert(child, f"{name}.", packed, policy, state, observe)
+            _convert(child, f"{name}.", packed, policy, state)
 
 
 def make_linear(name: str, packed: dict, policy: PrecisionPolicy, state: ExecState):
@@ -110,57 +104,14 @@ def make_linear(name: str, packed: dict, policy: PrecisionPolicy, state: ExecSta
     return Fp16Linear(name, state, w, b) if prec == "fp16" else Fp32Linear(name, state, w, b)
 
 
-class DeployDenoiser(nn.Module):
-    """eps_theta restructured for deployment (see the module docstring); `den` is a converted copy
-    of the student's Denoiser."""
+class DeployModel(SDDPlanner):
+    """The deployable: the SDD Planner with its linear and attention-matmul modules swapped for
+    the policy's INT8 / FP16 / FP32 deploy modules, and the DDIM timestep list it was calibrated
+    for (`timesteps`; the planner samples over it)."""
 
-    def __init__(self, den: nn.Module):
-        super().__init__()
-        self.den = den
-        self.D, self.n_tok, self.chunk = den.cfg.d_model, den.n_tok, den.chunk
-
-    def prepare(self, cond: dict[str, torch.Tensor]) -> dict:
-        d = self.den
-        z, zv = cond["z"], cond["z_valid"]
-        c = d.z_proj(cond["z_pool"]) + d.style_proj(cond["style_emb"])
-        if d.route_proj is not None:
-            c = c + d.route_proj(cond["route_emb"])
-        kv = [blk.cross_attn.project_kv(z) for blk in d.blocks]
-        key_bias = torch.zeros(zv.shape, dtype=z.dtype, device=z.device).masked_fill(~zv, NEG)[:, None, None, :]
-        return {"c": c, "kv": kv, "key_bias": key_bias}
-
-    def step(self, x: torch.Tensor, t: torch.Tensor, prep: dict, K: int) -> torch.Tensor:
-        d = self.den
-        BK, Fut, _ = x.shape
-        B, n, D = BK // K, self.n_tok, self.D
-        h = d.in_proj(x.reshape(BK, n, 2 * self.chunk)) + d.pos
-        c = d.t_mlp(sinusoidal(t.view(B, K)[:, 0], D)) + prep["c"]                # (B, D): one per scene
-        sc = F.silu(c)
-
-        def mod(hn, shift, scale):                                                 # per-scene modulation of K candidates
-            return (hn.view(B, K, n, D) * (1 + scale) + shift).view(BK, n, D)
-
-        def gate(g, y):
-            return (g * y.view(B, K, n, D)).view(BK, n, D)
-
-        for i, blk in enumerate(d.blocks):
-            s1, c1, g1, s2, c2, g2, s3, c3, g3 = blk.ada(sc)[:, None, None].chunk(9, dim=-1)   # (B, 1, 1, D)
-            h = h + gate(g1, blk.self_attn(mod(blk.norm1(h), s1, c1)))
-            h = h + gate(g2, blk.cross_attn(mod(blk.norm2(h), s2, c2), kv=prep["kv"][i], key_bias=prep["key_bias"], groups=K))
-            h = h + gate(g3, blk.ff(mod(blk.norm3(h), s3, c3)))
-        shift, scale = d.final_ada(sc)[:, None, None].chunk(2, dim=-1)
-        h = mod(d.final_norm(h), shift, scale)
-        return d.out_proj(h).reshape(BK, Fut, 2)
-
-
-class DeployModel(nn.Module):
-    """The deployable with the planner's model protocol (encode / repeat_cond / eps / normalizer).
-    `timesteps` is the DDIM timestep list it was calibrated for; the planner samples over it."""
-
-    def __init__(self, cfg: ModelConfig, normalizer: nn.Module, encoder: nn.Module, denoiser: DeployDenoiser,
-                 state: ExecState, timesteps: list[int], policy: PrecisionPolicy):
-        super().__init__()
-        self.cfg, self.normalizer, self.encoder, self.denoiser = cfg, normalizer, encoder, denoiser
+    def __init__(self, skel: SDDPlanner, state: ExecState, timesteps: list[int], policy: PrecisionPolicy):
+        nn.Module.__init__(self)
+        self.cfg, self.normalizer, self.encoder, self.denoiser = skel.cfg, skel.normalizer, skel.encoder, skel.denoiser
         object.__setattr__(self, "state", state)
         self.timesteps = [int(t) for t in timesteps]
         self.policy = policy
@@ -185,10 +136,9 @@ class DeployModel(nn.Module):
         state = ExecState(int8_kernel, fp16)
         if observe:
             state.observers = observe
-        enc, den = copy.deepcopy(skel.encoder), copy.deepcopy(skel.denoiser)
-        _convert(enc, "encoder.", packed, policy, state, set())
-        _convert(den, "denoiser.", packed, policy, state, set())
-        return cls(cfg, skel.normalizer, enc, DeployDenoiser(den), state, timesteps, policy).eval()
+        _convert(skel.encoder, "encoder.", packed, policy, state)
+        _convert(skel.denoiser, "denoiser.", packed, policy, state)
+        return cls(skel, state, timesteps, policy).eval()
 
     def set_modes(self, int8_kernel: str, fp16: str) -> "DeployModel":
         self.state.set_modes(int8_kernel, fp16)
@@ -196,12 +146,11 @@ class DeployModel(nn.Module):
 
     def encode(self, batch: dict[str, torch.Tensor], style: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         self.state.step = -1
-        style = batch["style"] if style is None else style
-        return self.encoder(self.normalizer.inputs(batch), style)
+        return super().encode(batch, style)
 
-    def repeat_cond(self, cond: dict[str, torch.Tensor], k: int) -> dict:
+    def prepare(self, cond: dict[str, torch.Tensor], k: int) -> dict:
         self.state.step = -1
-        return {"prep": self.denoiser.prepare(cond), "k": int(k)}
+        return super().prepare(cond, k)
 
     def step_index(self, t: int) -> int:
         i = self._step_of.get(int(t))
@@ -211,9 +160,11 @@ class DeployModel(nn.Module):
             return 0
         return i
 
-    def eps(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict) -> torch.Tensor:
-        self.state.step = self.step_index(int(t[0]))
+    def eps(self, x_t: torch.Tensor, t: torch.Tensor, prep: dict, step: int | torch.Tensor | None = None) -> torch.Tensor:
+        """`step`: the index of t in `timesteps` (an int or a 0-d tensor, what a captured graph
+        passes); looked up from t when None."""
+        self.state.step = self.step_index(int(t.reshape(-1)[0])) if step is None else step
         try:
-            return self.denoiser.step(x_t, t, cond["prep"], cond["k"])
+            return self.denoiser.step(x_t, t, prep)
         finally:
             self.state.step = -1        # outside the denoising loop (the encoder and prepare run at -1)

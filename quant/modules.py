@@ -1,5 +1,7 @@
 """The deployable's layers: INT8, FP16 and FP32 linear layers and an attention block whose matmuls
-run at a chosen precision, all reading one shared execution state.
+run at a chosen precision (`Fp16AttentionMatmul`), all reading one shared execution state. They
+replace the full-precision model's `nn.Linear` and `AttentionMatmul` modules in place
+(quant/deploy.py): the deployable runs the teacher's and student's forward, not a copy of it.
 
 Two execution paths for INT8 layers, chosen by `ExecState.int8_kernel`:
     emulate  q = clamp(round(x / s_x), -128, 127); y = b + (q @ W_q^T) * (s_x s_w), with the integer
@@ -28,7 +30,6 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from teacher.attention import NEG
 from quant.fakequant import ACT_QMAX, ACT_QMIN, quantize, round_fp16
 
 INT8_KERNELS = ("emulate", "int")
@@ -41,7 +42,8 @@ class ExecState:
 
     def __init__(self, int8_kernel: str = "emulate", fp16: str = "emulate"):
         self.set_modes(int8_kernel, fp16)
-        self.step: int | torch.Tensor = -1          # DDIM step index; -1 outside the denoising loop
+        self.step: int | torch.Tensor = -1          # DDIM step index (an int, or a 0-d tensor in a captured graph);
+                                                    # -1 outside the denoising loop
         self.observers: dict | None = None          # name -> ActivationObserver while calibrating
         self.observe_smooth: dict = {}              # name -> SmoothQuant factors the observed input is divided by
         self.calls: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
@@ -55,7 +57,7 @@ class ExecState:
         self.int8_kernel, self.fp16 = int8_kernel, fp16
 
     def record(self, name: str, kernel: str) -> None:
-        if self.count_calls:
+        if self.count_calls and not torch.compiler.is_compiling():
             self.calls[name][kernel] += 1
 
 
@@ -90,23 +92,16 @@ class Fp16Linear(DeployLinear):
         super().__init__(name, state, weight.shape[1], weight.shape[0])
         self.register_buffer("weight", weight.to(torch.float16).contiguous())
         self.register_buffer("bias", bias.to(torch.float16).contiguous())
-        self._w32 = self._b32 = None
-
-    def _f32(self):
-        if self._w32 is None or self._w32.device != self.weight.device:
-            self._w32, self._b32 = self.weight.float(), self.bias.float()
-        return self._w32, self._b32
-
-    def _apply(self, fn, recurse=True):
-        self._w32 = self._b32 = None
-        return super()._apply(fn, recurse)
+        # the FP32 values of the FP16-stored weights, made once (not part of the artifact's tensors)
+        self.register_buffer("weight_f32", self.weight.float(), persistent=False)
+        self.register_buffer("bias_f32", self.bias.float(), persistent=False)
 
     def forward(self, x):
         mode = self.state.fp16
         if mode == "native" and x.is_cuda:
             self.state.record(self.name, "fp16")
             return F.linear(x.half(), self.weight, self.bias).float()
-        w, b = self._f32()
+        w, b = self.weight_f32, self.bias_f32
         if mode == "emulate":
             self.state.record(self.name, "fp16-emulated")
             return round_fp16(F.linear(round_fp16(x), w, b))
@@ -135,22 +130,16 @@ class Int8Linear(DeployLinear):
         # quantization (on the target this folds into the preceding normalisation / modulation),
         # exactly as the calibration observer divided it
         self.register_buffer("input_smooth", None if input_smooth is None else input_smooth.float().contiguous())
-        self._wf = self._rescale = None
-
-    def _apply(self, fn, recurse=True):
-        self._wf = self._rescale = None
-        return super()._apply(fn, recurse)
-
-    def _scale(self) -> torch.Tensor:
-        s = self.input_scale
-        return s[self.state.step] if s.numel() > 1 else s[0]
+        # derived once (not part of the artifact's tensors): the output rescale s_x s_w per step and
+        # the integer weights as float32 for the emulated path
+        self.register_buffer("rescale", self.input_scale[:, None] * self.weight_scale[None], persistent=False)
+        self.register_buffer("weight_f32", self.weight_int8.to(torch.float32), persistent=False)
 
     def _derived(self):
-        """The step's input scale s and output rescale (s s_w), the latter computed once."""
-        if self._rescale is None or self._rescale.device != self.input_scale.device:
-            self._rescale = self.input_scale[:, None] * self.weight_scale[None]
-        i = self.state.step if self.input_scale.numel() > 1 else 0
-        return self.input_scale[i], self._rescale[i]
+        """The step's input scale s and output rescale (s s_w): one per DDIM step (indexed by
+        `ExecState.step`, an int or a 0-d tensor) or one for all steps."""
+        i = 0 if self.input_scale.numel() == 1 else self.state.step
+        return self.input_scale[i], self.rescale[i]
 
     def forward(self, x):
         # the one quantization expression (quant.fakequant.quantize), in both the integer and the emulated path
@@ -162,9 +151,7 @@ class Int8Linear(DeployLinear):
             acc = torch._int_mm(q.reshape(-1, self.in_features).to(torch.int8), self.weight_int8.t())
             return torch.addcmul(self.bias, acc.to(torch.float32), rescale).reshape(*lead, self.out_features)
         self.state.record(self.name, "int8-emulated")
-        if self._wf is None:
-            self._wf = self.weight_int8.to(torch.float32)
-        return torch.addcmul(self.bias, F.linear(q, self._wf), rescale)
+        return torch.addcmul(self.bias, F.linear(q, self.weight_f32), rescale)
 
 
 def _int_mm_ok(q: torch.Tensor, n: int) -> bool:
@@ -174,56 +161,26 @@ def _int_mm_ok(q: torch.Tensor, n: int) -> bool:
     return q.numel() // q.shape[-1] > 16 and q.shape[-1] % 8 == 0 and n % 8 == 0
 
 
-class DeployAttention(nn.Module):
-    """MultiHeadAttention (teacher/attention.py) with its projections as deploy layers, the two
-    matmuls and the softmax at the policy's precision, and two deployment forms:
-    precomputed keys/values (`kv`, for cross-attention to z_style, computed once per planning call)
-    and `groups` (K candidates of one scene share one set of keys: no K-fold copies of z_style)."""
+class Fp16AttentionMatmul(nn.Module):
+    """teacher.attention.AttentionMatmul at FP16 (the policy's `<attention>.matmul` entry): under
+    `ExecState.fp16 == "emulate"` its inputs, scores, softmax and output are rounded to FP16 (FP32
+    accumulation); otherwise it computes in FP32, as the reference module does."""
 
-    def __init__(self, name: str, state: ExecState, heads: int, dim: int, q_proj, k_proj, v_proj, out_proj, matmul: str):
+    precision = "fp16"
+
+    def __init__(self, name: str, state: ExecState, dh: int):
         super().__init__()
-        self.name, self.heads, self.dim, self.dh = name, heads, dim, dim // heads
+        self.name, self.dh = name, dh
         object.__setattr__(self, "state", state)
-        self.q_proj, self.k_proj, self.v_proj, self.out_proj = q_proj, k_proj, v_proj, out_proj
-        self.matmul_precision = matmul
 
-    def _r(self, x):
-        return round_fp16(x) if self.matmul_precision == "fp16" and self.state.fp16 == "emulate" else x
-
-    def _split(self, x):
-        B, L, _ = x.shape
-        return x.view(B, L, self.heads, self.dh).transpose(1, 2)
-
-    def project_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._split(self.k_proj(context)), self._split(self.v_proj(context))
-
-    def forward(self, x, context=None, key_valid=None, bias=None, scores_override=None, kv=None, key_bias=None, groups: int = 1):
-        r = self._r
-        emulated = self.matmul_precision == "fp16" and self.state.fp16 == "emulate"
-        self.state.record(f"{self.name}.matmul", "fp16-emulated" if emulated else "fp32")
-        q = self._split(self.q_proj(x))
-        if kv is None:
-            ctx = x if context is None else context
-            k, v = self.project_kv(ctx)
-        else:
-            k, v = kv
-        BG, H, Lq, dh = q.shape
-        if groups > 1:                                   # (B*G, H, Lq, dh) -> (B, H, G*Lq, dh)
-            q = q.view(BG // groups, groups, H, Lq, dh).transpose(1, 2).reshape(BG // groups, H, groups * Lq, dh)
+    def forward(self, q, k, v, bias=None, scores_override=None):
+        emulate = self.state.fp16 == "emulate"
+        self.state.record(self.name, "fp16-emulated" if emulate else "fp32")
+        r = round_fp16 if emulate else (lambda x: x)
         if scores_override is None:
             scores = r(torch.matmul(r(q), r(k).transpose(-1, -2)) / math.sqrt(self.dh))
         else:
-            scores = scores_override.expand(q.shape[0], self.heads, q.shape[2], k.shape[2])
+            scores = scores_override.expand(q.shape[0], q.shape[1], q.shape[2], k.shape[2])
         if bias is not None:
             scores = scores + bias
-        if key_valid is not None:
-            scores = scores.masked_fill(~key_valid[:, None, None, :], NEG)
-        if key_bias is not None:
-            scores = scores + key_bias
-        attn = r(torch.softmax(scores, dim=-1))
-        out = r(torch.matmul(attn, r(v)))
-        if groups > 1:                                   # (B, H, G*Lq, dh) -> (B*G, Lq, D)
-            out = out.view(BG // groups, H, groups, Lq, dh).permute(0, 2, 3, 1, 4).reshape(BG, Lq, self.dim)
-        else:
-            out = out.transpose(1, 2).reshape(BG, Lq, self.dim)
-        return self.out_proj(out)
+        return r(torch.matmul(r(torch.softmax(scores, dim=-1)), r(v)))

@@ -188,7 +188,7 @@ def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSched
                 x0 = teacher.normalizer.traj_to_model(b["ego_future"][..., :2]).repeat_interleave(R, 0)
                 tt, ee = t[sl].reshape(-1).to(dev), eps[sl].reshape(-1, F, 2).to(dev)
                 tap.take()
-                e_t = teacher.eps(schedule.q_sample(x0, tt, ee), tt, teacher.repeat_cond(cond, R))
+                e_t = teacher.eps(schedule.q_sample(x0, tt, ee), tt, teacher.prepare(cond, R))
                 h = torch.stack(tap.take(), 1)                                 # (n R, nb, tokens, D)
                 out_eps.append(e_t.view(n, R, F, 2).float().cpu())
                 out_z.append(cond["z"].half().cpu())
@@ -219,9 +219,10 @@ def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSched
 def denoise(model: SDDPlanner, sampler, cond: dict, x: torch.Tensor, clip: float | None = CLIP_X0) -> torch.Tensor:
     """Deterministic (eta = 0) denoising from x_T over the sampler's timesteps, unguided: x_0 in
     model space. Differentiable when called with gradients enabled."""
+    prep = model.prepare(cond, 1)
     for t in sampler.timesteps:
-        tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
-        x, _ = sampler.step(model.eps(x, tt, cond), t, x, clip_x0=clip)
+        tt = torch.full((1,), t, dtype=torch.long, device=x.device)
+        x, _ = sampler.step(model.eps(x, tt, prep), t, x, clip_x0=clip)
     return x
 
 
@@ -251,7 +252,7 @@ def distill_losses(student: SDDPlanner, proj: Projections, schedule: NoiseSchedu
     x_t = schedule.q_sample(x0, t, eps)
     cond = student.encode(batch)
     tap.take()
-    e_s = student.eps(x_t, t, student.repeat_cond(cond, reps))
+    e_s = student.eps(x_t, t, student.prepare(cond, reps))
     h_s = tap.take()
     out = {"eps_teacher": (e_s - eps_teacher).pow(2).mean(), "eps_true": (e_s - eps).pow(2).mean(),
            "feat_encoder": relative_error(proj.z(cond["z"]), z_t.float(), z_valid.float())}

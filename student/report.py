@@ -37,9 +37,9 @@ def flops_per_call(model, batch: dict, candidates: int = 16, steps: int = 15) ->
     b = {k: v[:1] for k, v in batch.items()}
     cond = model.encode(b)
     enc = _count(lambda: model.encode(b))
-    ck = model.repeat_cond(cond, candidates)
+    ck = model.prepare(cond, candidates)
     x = torch.zeros(candidates, model.cfg.future, 2, device=b["ego_hist"].device)
-    t = torch.full((candidates,), 500, dtype=torch.long, device=x.device)
+    t = torch.full((1,), 500, dtype=torch.long, device=x.device)
     den = _count(lambda: model.eps(x, t, ck))
     return {"parameters": int(sum(p.numel() for p in model.parameters())),
             "encoder_parameters": int(sum(p.numel() for p in model.encoder.parameters())),

@@ -2,14 +2,25 @@
 trajectory, tokenised in chunks of `chunk` waypoints, conditioned through scale-shift (adaptive
 layer norm, "Scale Shift" in the paper's Fig. 2) from the timestep embedding, the pooled z_style
 and the style embedding, with cross-attention to z_style. adaLN-Zero initialisation (DiT, Peebles &
-Xie 2023): every residual branch starts gated to zero, the output projection at zero."""
+Xie 2023): every residual branch starts gated to zero, the output projection at zero.
+
+One implementation for the teacher, the student and the deployable (whose precision is injected
+by swapping its linear and attention-matmul modules, quant/deploy.py), in two parts:
+    prep = denoiser.prepare(cond, K)      once per call: what is constant over the denoising loop
+                                          (the scene / style / route conditioning, z_style's
+                                          cross-attention keys and values, its mask as an additive
+                                          bias), for B scenes whose K consecutive rows share them
+    eps  = denoiser.step(x_t, t, prep)    per denoising step, x_t (B*K, F, 2); t (B*K,) per row
+                                          (training), or one timestep for all rows (planning: the
+                                          timestep embedding and adaLN modulation run once per
+                                          scene, not per candidate)"""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-from teacher.attention import FeedForward, MultiHeadAttention, sinusoidal
+from teacher.attention import FeedForward, MultiHeadAttention, key_bias, sinusoidal
 from teacher.config import ModelConfig
 
 
@@ -26,11 +37,21 @@ class AdaLNBlock(nn.Module):
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x, c, z, z_valid):
-        s1, c1, g1, s2, c2, g2, s3, c3, g3 = self.ada(nn.functional.silu(c))[:, None].chunk(9, dim=-1)
-        x = x + g1 * self.self_attn(self.norm1(x) * (1 + c1) + s1)
-        x = x + g2 * self.cross_attn(self.norm2(x) * (1 + c2) + s2, context=z, key_valid=z_valid)
-        return x + g3 * self.ff(self.norm3(x) * (1 + c3) + s3)
+    def forward(self, h, sc, kv, kbias, K: int):
+        """h (B*K, n, D); sc = silu(c) (B, R, 1, D) with R = K (per row) or 1 (per scene)."""
+        BK, n, D = h.shape
+        B = BK // K
+        s1, c1, g1, s2, c2, g2, s3, c3, g3 = self.ada(sc).chunk(9, dim=-1)
+
+        def mod(hn, shift, scale):
+            return (hn.view(B, K, n, D) * (1 + scale) + shift).view(BK, n, D)
+
+        def gate(g, y):
+            return (g * y.view(B, K, n, D)).view(BK, n, D)
+
+        h = h + gate(g1, self.self_attn(mod(self.norm1(h), s1, c1)))
+        h = h + gate(g2, self.cross_attn(mod(self.norm2(h), s2, c2), kv=kv, bias=kbias, groups=K))
+        return h + gate(g3, self.ff(mod(self.norm3(h), s3, c3)))
 
 
 class Denoiser(nn.Module):
@@ -54,15 +75,32 @@ class Denoiser(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict[str, torch.Tensor]) -> torch.Tensor:
-        """x_t (B, F, 2) normalised trajectory, t (B,) integer timesteps -> eps (B, F, 2)."""
-        B, F, _ = x_t.shape
-        h = self.in_proj(x_t.reshape(B, self.n_tok, 2 * self.chunk)) + self.pos
-        c = self.t_mlp(sinusoidal(t, self.cfg.d_model)) + self.z_proj(cond["z_pool"]) + self.style_proj(cond["style_emb"])
+    def prepare(self, cond: dict[str, torch.Tensor], K: int) -> dict:
+        """What is constant over the denoising loop, for B scenes of K candidates each."""
+        c = self.z_proj(cond["z_pool"]) + self.style_proj(cond["style_emb"])
         if self.route_proj is not None:
             c = c + self.route_proj(cond["route_emb"])
-        for blk in self.blocks:
-            h = blk(h, c, cond["z"], cond["z_valid"])
-        shift, scale = self.final_ada(nn.functional.silu(c))[:, None].chunk(2, dim=-1)
-        h = self.final_norm(h) * (1 + scale) + shift
-        return self.out_proj(h).reshape(B, F, 2)
+        # K is not stored: step reads it from the shapes (rows of x_t / scenes), so prep is tensors only
+        return {"c": c, "kv": [blk.cross_attn.project_kv(cond["z"]) for blk in self.blocks],
+                "key_bias": key_bias(cond["z_valid"], cond["z"].dtype)}
+
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, prep: dict) -> torch.Tensor:
+        """x_t (B*K, F, 2) normalised trajectories; t (B*K,) integer timesteps, or (1,) / () one
+        timestep for every row -> eps (B*K, F, 2)."""
+        BK, F, _ = x_t.shape
+        B, D, n = prep["c"].shape[0], self.cfg.d_model, self.n_tok
+        K = BK // B
+        h = self.in_proj(x_t.reshape(BK, n, 2 * self.chunk)) + self.pos
+        temb = self.t_mlp(sinusoidal(t.reshape(-1), D))                            # (B*K or 1, D)
+        rows = K if temb.shape[0] == BK else 1
+        c = temb.view(-1, rows, D) + prep["c"][:, None]                            # (B, rows, D)
+        sc = nn.functional.silu(c)[:, :, None]                                     # (B, rows, 1, D)
+        for blk, kv in zip(self.blocks, prep["kv"]):
+            h = blk(h, sc, kv, prep["key_bias"], K)
+        shift, scale = self.final_ada(sc).chunk(2, dim=-1)
+        h = (self.final_norm(h).view(B, K, n, D) * (1 + scale) + shift).view(BK, n, D)
+        return self.out_proj(h).reshape(BK, F, 2)
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict[str, torch.Tensor]) -> torch.Tensor:
+        """eps for x_t (B, F, 2) at t (B,), one row per scene of cond."""
+        return self.step(x_t, t, self.prepare(cond, 1))

@@ -2,8 +2,8 @@
 
 The model interface every planner uses (teacher, student, deployable):
     cond = model.encode(batch)            # once per planning call
-    cond = model.repeat_cond(cond, K)     # K candidates share one encoding
-    eps  = model.eps(x_t, t, cond)        # per denoising step
+    prep = model.prepare(cond, K)         # once per call: K candidates (consecutive rows) share one encoding
+    eps  = model.eps(x_t, t, prep)        # per denoising step: t (B*K,) per row, or one timestep for all rows
     model.normalizer.traj_to_model / traj_from_model  # metres <-> the model's trajectory space
 """
 
@@ -108,6 +108,15 @@ class Normalizer(nn.Module):
         flat = (z.reshape(*z.shape[:-2], 2 * self.F) * self.traj_std) @ self.traj_basis.T + self.traj_mean
         return flat.reshape(z.shape)
 
+    def traj_pullback(self, g: torch.Tensor) -> torch.Tensor:
+        """A gradient in metres (..., F, 2) -> the gradient w.r.t. the model-space trajectory
+        (traj_from_model is linear: the transpose of its matrix)."""
+        return ((g.reshape(*g.shape[:-2], 2 * self.F) @ self.traj_basis) * self.traj_std).reshape(g.shape)
+
+    def traj_delta_to_metres(self, dz: torch.Tensor) -> torch.Tensor:
+        """A model-space displacement -> the displacement in metres (the mean cancels)."""
+        return ((dz.reshape(*dz.shape[:-2], 2 * self.F) * self.traj_std) @ self.traj_basis.T).reshape(dz.shape)
+
 
 class SDDPlanner(nn.Module):
     def __init__(self, cfg: ModelConfig, norm_stats: dict):
@@ -121,12 +130,13 @@ class SDDPlanner(nn.Module):
         style = batch["style"] if style is None else style
         return self.encoder(self.normalizer.inputs(batch), style)
 
-    @staticmethod
-    def repeat_cond(cond: dict[str, torch.Tensor], k: int) -> dict[str, torch.Tensor]:
-        return {key: v.repeat_interleave(k, dim=0) for key, v in cond.items()}
+    def prepare(self, cond: dict[str, torch.Tensor], k: int) -> dict:
+        return self.denoiser.prepare(cond, k)
 
-    def eps(self, x_t: torch.Tensor, t: torch.Tensor, cond: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.denoiser(x_t, t, cond)
+    def eps(self, x_t: torch.Tensor, t: torch.Tensor, prep: dict, step: int | torch.Tensor | None = None) -> torch.Tensor:
+        """`step`, the index of t in the sampler's list, is for models whose layers depend on it
+        (the deployable's per-step INT8 input scales); the full-precision model ignores it."""
+        return self.denoiser.step(x_t, t, prep)
 
     def forward(self, x_t, t, batch):
-        return self.eps(x_t, t, self.encode(batch))
+        return self.eps(x_t, t, self.prepare(self.encode(batch), 1))

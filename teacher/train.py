@@ -208,7 +208,7 @@ def diffusion_loss(model: SDDPlanner, schedule: NoiseSchedule, batch: dict, t: t
     """L_diff = E ||eps - eps_theta(x_t, t, z_style)||^2 (section IV-C2), `reps` draws per sample."""
     x0 = model.normalizer.traj_to_model(batch["ego_future"][..., :2]).repeat_interleave(reps, dim=0)
     x_t = schedule.q_sample(x0, t, eps)
-    cond = model.repeat_cond(model.encode(batch), reps)
+    cond = model.prepare(model.encode(batch), reps)
     return (model.eps(x_t, t, cond) - eps).pow(2).mean()
 
 

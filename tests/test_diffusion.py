@@ -96,3 +96,22 @@ def test_sampler_spec_and_bad_config():
         SamplerSpec("euler", 10).build(S)
     with pytest.raises(ValueError):
         ScheduleConfig(beta_start=0.1, beta_end=0.01)
+
+
+@pytest.mark.parametrize("kind,eta", [("ddim", 0.0), ("ddim", 0.7), ("ddpm", 0.0)])
+def test_update_coefficients_equal_the_step(kind, eta):
+    """The planning call's one update form, x_prev = c_x0 x0 + c_eps eps + c_noise z, equals each
+    sampler's step at every timestep (oracle: the step itself)."""
+    sched = NoiseSchedule(ScheduleConfig())
+    s = (DDIMSampler(sched, eta=eta) if kind == "ddim" else DDPMSampler(sched))
+    s.set_timesteps(15) if kind == "ddim" else s.set_timesteps()
+    g = torch.Generator().manual_seed(3)
+    ts = s.timesteps if kind == "ddim" else s.timesteps[::97] + [0]
+    for t in ts:
+        x = torch.randn(4, 50, 2, generator=g, dtype=torch.float64)
+        eps = torch.randn(4, 50, 2, generator=g, dtype=torch.float64)
+        z = torch.randn(4, 50, 2, generator=g, dtype=torch.float64)
+        ref, x0 = s.step(eps, t, x, noise=z)
+        c_x0, c_eps, c_noise = s.coefficients(t)
+        torch.testing.assert_close(c_x0 * x0 + c_eps * eps + c_noise * z, ref, rtol=1e-9, atol=1e-9)
+    assert s.coefficients(s.timesteps[-1])[2] == 0.0          # no noise after the last step

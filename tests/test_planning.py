@@ -48,18 +48,18 @@ def test_collision_energy_and_weights_closed_forms():
     assert collision_energy(x, ctx).item() == pytest.approx(torch.exp(-d**2 / 2.5**2).sum().item(), rel=1e-5)
     cfg = GuidanceConfig(v_max_rel=20.0, eps=0.5)
     ctx.cap_x = torch.full((1, F), 20.0)
-    w_c, w_s = weights(x, 999, 1000, ctx, cfg)
+    w_c, w_s = weights(x, 0.999, ctx, cfg)
     alpha = 1.2 / 1.8 * (1 + 0.8 * 0.999)
     v_rel = 15.0                                 # ego 10 m/s towards an agent coming at 5 m/s
     assert w_c.item() == pytest.approx(alpha / (d.min().item() + 0.5) * (v_rel / 20.0), rel=1e-4)
     # the default normalises by the scene's largest closing speed: the only agent gets 1
-    w_c2, _ = weights(x, 999, 1000, ctx, GuidanceConfig())
+    w_c2, _ = weights(x, 0.999, ctx, GuidanceConfig())
     assert w_c2.item() == pytest.approx(alpha / (d.min().item() + 0.5), rel=1e-4)
     beta = 2.5 * (1 - 0.6 * 0.999)
     # the agent ahead in the path caps the benchmark speed, so |dv| is measured against that cap
     assert 0 < w_s.item() <= beta * 1.5 + 1e-6
-    assert weights(x, 999, 1000, context(valid=False), cfg)[0].item() == 0.0   # no valid agent, no collision weight
-    fw = weights(x, 999, 1000, ctx, GuidanceConfig(mode="fixed"))
+    assert weights(x, 0.999, context(valid=False), cfg)[0].item() == 0.0   # no valid agent, no collision weight
+    fw = weights(x, 0.999, ctx, GuidanceConfig(mode="fixed"))
     assert fw[0].item() == pytest.approx(0.6) and fw[1].item() == pytest.approx(0.4)
     assert torch.allclose(speeds(x), torch.full((1, F), 10.0))
 
@@ -71,6 +71,9 @@ class TwoPathModel(torch.nn.Module):
     guidance should steer them to the other mode."""
 
     class Norm:
+        # the whitening guidance pulls gradients back through (traj_from_model below, written out)
+        traj_mean, traj_basis, traj_std = torch.zeros(2 * F), torch.eye(2 * F), torch.full((2 * F,), 20.0)
+
         @staticmethod
         def traj_to_model(x):
             return x / 20.0
@@ -93,10 +96,11 @@ class TwoPathModel(torch.nn.Module):
         return {"n": torch.zeros(style.shape[0], 1)}
 
     @staticmethod
-    def repeat_cond(cond, k):
+    def prepare(cond, k):
         return {k2: v.repeat_interleave(k, 0) for k2, v in cond.items()}
 
-    def eps(self, x, t, cond):
+    def eps(self, x, t, cond, step=None):
+        t = t.expand(x.shape[0])
         a = self.schedule.alphas_cumprod[t].float()[:, None, None, None]      # (M, 1, 1, 1)
         s2 = self.s**2
         var = a * s2 + 1 - a                                                # marginal variance of x_t per mode

@@ -181,6 +181,27 @@ def _batch(dataset_dir, n=3):
     return DriveDataset(dataset_dir, "val").gather(np.arange(n))
 
 
+def test_the_deployable_runs_the_models_own_forward(smoke_model, dataset_dir):
+    """No second copy of the forward: every module of the FP32 deployable is the student's class
+    except the swapped linear layers (and the FP16 attention matmuls under the default policy)."""
+    from quant.modules import DeployLinear, Fp16AttentionMatmul
+    from teacher.attention import AttentionMatmul
+
+    model, meta = smoke_model
+    fp32 = default_policy(model, all_fp32=True)
+    dm = DeployModel.from_packed(model.cfg, meta["normalization"], pack(model, fp32), fp32, ddim_timesteps(1000, 15))
+    ref = dict(model.named_modules())
+    for name, m in dm.named_modules():
+        if name and not isinstance(m, DeployLinear):
+            assert type(m) is type(ref[name]), name
+    pol = default_policy(model)
+    dq = DeployModel.from_packed(model.cfg, meta["normalization"], pack(model, pol, {n: {"input_scale": torch.ones(1),
+                                 "weight_range": torch.ones(mod.out_features)} for n, mod in ref.items()
+                                 if n in pol.names(precision="int8")}), pol, ddim_timesteps(1000, 15))
+    mm = [n for n, m in dq.named_modules() if isinstance(m, (AttentionMatmul, Fp16AttentionMatmul))]
+    assert mm and all(isinstance(dict(dq.named_modules())[n], Fp16AttentionMatmul) == (pol[n] == "fp16") for n in mm)
+
+
 def test_the_restructured_step_equals_the_model(smoke_model, dataset_dir):
     model, meta = smoke_model
     fp32 = default_policy(model, all_fp32=True)
@@ -190,8 +211,8 @@ def test_the_restructured_step_equals_the_model(smoke_model, dataset_dir):
     x = torch.randn(3 * 5, model.cfg.future, 2, generator=torch.Generator().manual_seed(0))
     for t in (ts[0], ts[7], ts[-1]):
         tt = torch.full((15,), t)
-        ref = model.eps(x, tt, model.repeat_cond(model.encode(b), 5))
-        got = dm.eps(x, tt, dm.repeat_cond(dm.encode(b), 5))
+        ref = model.eps(x, tt, model.prepare(model.encode(b), 5))
+        got = dm.eps(x, tt, dm.prepare(dm.encode(b), 5))
         assert torch.allclose(got, ref, atol=1e-5, rtol=1e-5)
 
 
@@ -218,8 +239,8 @@ def test_emulated_and_integer_paths_agree_and_fp16_layers_never_run_int8(smoke_m
     x = torch.randn(3 * 4, model.cfg.future, 2, generator=torch.Generator().manual_seed(0))
     tt = torch.full((12,), ts[5])
     with torch.no_grad():
-        e1 = emu.eps(x, tt, emu.repeat_cond(emu.encode(b), 4))
-        e2 = real.eps(x, tt, real.repeat_cond(real.encode(b), 4))
+        e1 = emu.eps(x, tt, emu.prepare(emu.encode(b), 4))
+        e2 = real.eps(x, tt, real.prepare(real.encode(b), 4))
     # the stated bound: the integer product is exact in both paths, so they agree to float32 rounding
     assert float((e1 - e2).abs().max()) <= 1e-5 * max(1.0, float(e1.abs().max()))
     sched = NoiseSchedule()
@@ -247,7 +268,9 @@ def test_per_step_scales_are_picked_by_step(smoke_model, dataset_dir):
     dm = DeployModel.from_packed(model.cfg, meta["normalization"], pack(model, policy, q), policy, ts)
     lin = next(m for m in dm.modules() if isinstance(m, Int8Linear) and m.input_scale.numel() == 15)
     dm.state.step = 7
-    assert float(lin._scale()) == float(lin.input_scale[7])
+    assert float(lin._derived()[0]) == float(lin.input_scale[7])
+    dm.state.step = torch.tensor(7)                     # what a captured graph passes
+    assert float(lin._derived()[0]) == float(lin.input_scale[7])
     with pytest.raises(ValueError, match="not one of the deployable's DDIM timesteps"):
         dm.step_index(500)
 

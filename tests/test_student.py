@@ -74,7 +74,7 @@ def _targets(t, schedule, b, tt, eps, reps, blocks):
     with torch.no_grad():
         cond = t.encode(b)
         x0 = t.normalizer.traj_to_model(b["ego_future"][..., :2]).repeat_interleave(reps, 0)
-        e = t.eps(schedule.q_sample(x0, tt, eps), tt, t.repeat_cond(cond, reps))
+        e = t.eps(schedule.q_sample(x0, tt, eps), tt, t.prepare(cond, reps))
         h = torch.stack(tap.take(), 1)
     tap.close()
     return e, cond["z"], cond["z_valid"], h

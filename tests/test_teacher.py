@@ -1,6 +1,7 @@
 """The SDD Planner network: shapes, masking, kappa, the Kronecker identity, attention variants,
 explicit projections, training (loss decreases, resume bit for bit), checkpoints."""
 
+import copy
 import json
 import shutil
 
@@ -54,8 +55,32 @@ def test_shapes(model, batch):
     L = cfg.max_agents + 1 + cfg.max_lanes + cfg.max_lights + 2 + int(cfg.route_token)
     assert cond["z"].shape == (B, L, cfg.d_model) and cond["z_valid"].shape == (B, L)
     x = torch.randn(B, cfg.future, 2)
-    eps = model.eps(x, torch.full((B,), 500), cond)
+    eps = model.eps(x, torch.full((B,), 500), model.prepare(cond, 1))
     assert eps.shape == (B, cfg.future, 2) and torch.isfinite(eps).all()
+
+
+def test_prepared_step_equals_per_row_forward(model, batch):
+    """The planning form (one prepare per call; K candidates sharing one z_style; one timestep for
+    all rows, modulation once per scene) equals the per-row form on K-fold copies of every input."""
+    K, B = 3, batch["style"].shape[0]
+    model = copy.deepcopy(model)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.parameters():          # adaLN-zero starts with eps = 0: give every weight a value
+            p.add_(torch.randn(p.shape, generator=g) * 0.2)
+        cond = model.encode(batch)
+        x = torch.randn(B * K, model.cfg.future, 2, generator=torch.Generator().manual_seed(1))
+        rep = {k: v.repeat_interleave(K, 0) for k, v in cond.items()}
+        ref = model.eps(x, torch.full((B * K,), 420), model.prepare(rep, 1))
+        per_row = model.eps(x, torch.full((B * K,), 420), model.prepare(cond, K))
+        shared = model.eps(x, torch.tensor([420]), model.prepare(cond, K))
+        t_rows = torch.arange(B * K) * 37 % 1000                      # different timesteps per row
+        mixed_ref = model.eps(x, t_rows, model.prepare(rep, 1))
+        mixed = model.eps(x, t_rows, model.prepare(cond, K))
+    torch.testing.assert_close(per_row, ref, rtol=0, atol=1e-5)
+    torch.testing.assert_close(shared, ref, rtol=0, atol=1e-5)
+    torch.testing.assert_close(mixed, mixed_ref, rtol=0, atol=1e-5)
+    assert not torch.allclose(mixed, ref)
 
 
 def test_invalid_agent_changes_nothing(model, batch):
@@ -66,13 +91,13 @@ def test_invalid_agent_changes_nothing(model, batch):
     t = torch.full((x.shape[0],), 300)
     with torch.no_grad():
         ref_cond = model.encode(b)
-        ref = model.eps(x, t, ref_cond)
+        ref = model.eps(x, t, model.prepare(ref_cond, 1))
         b2 = {k: v.clone() for k, v in b.items()}
         b2["agents"][:, 0] = torch.randn_like(b2["agents"][:, 0]) * 50
         b2["agents_mask"][:, 0] = True
         b2["agents_class"][:, 0] = 1
         cond = model.encode(b2)
-        out = model.eps(x, t, cond)
+        out = model.eps(x, t, model.prepare(cond, 1))
     keep = ref_cond["z_valid"].clone()
     keep[:, 1] = False   # the invalid agent's own token
     torch.testing.assert_close(cond["z"][keep], ref_cond["z"][keep], rtol=0, atol=1e-5)

@@ -214,11 +214,13 @@ def cmd_quantize(args) -> int:
 def cmd_export(args) -> int:
     from quant.artifact import export
 
-    s = export(args.quantized, args.out, quiet=args.quiet)
+    s = export(args.quantized, args.out, quiet=args.quiet, runtime=not args.no_runtime)
+    rt = s.get("runtime")
     _emit(args, s, f"exported the deployable to {s['out']} in {s['export_s']} s: "
                    + ", ".join(f"{n} {b / 1024:.0f} KiB" for n, b in s["files"].items())
                    + f"; programs check against eager: encoder {s['encoder_check_max_abs_diff']:.2g}, "
-                     f"denoiser step {s['denoiser_step_check_max_abs_diff']:.2g} (max abs difference)")
+                     f"denoiser step {s['denoiser_step_check_max_abs_diff']:.2g} (max abs difference)"
+                   + (f"; CPU runtime (AOTInductor) compiled in {rt['wall_s']} s, cached as {rt['key']}" if rt else ""))
     return EXIT_OK
 
 
@@ -343,6 +345,17 @@ def cmd_pipeline(args) -> int:
 PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", "selection": "cost"}   # for --model
 
 
+def _engine(args, model, meta) -> str:
+    """--engine auto: a deployable on the CPU runs its compiled runtime (aoti), on CUDA torch.compile;
+    a teacher or student checkpoint the eager reference."""
+    e = getattr(args, "engine", None) or "auto"
+    if e != "auto":
+        return e
+    if meta.get("kind") != "sdd-deployable":
+        return "eager"
+    return "aoti" if next(model.parameters()).device.type == "cpu" else "compile"
+
+
 def _planner_from_args(args, model, meta):
     """A model's planner from --sampler/--steps/--candidates/--guidance/--selection (defaults
     PLANNER_DEFAULTS, or beside an --artifact its manifest's settings; DDIM steps: a student's
@@ -355,14 +368,22 @@ def _planner_from_args(args, model, meta):
     from toolchain.planning.selection import SelectionConfig
 
     if meta.get("kind") == "sdd-deployable":
-        from quant.artifact import planner_config
 
-        cfg = planner_config(meta, "the artifact's manifest.json")
+        from quant.artifact import cpu_runtime, default_planner
+
+        engine = _engine(args, model, meta)
         try:
-            schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
+            planner = default_planner(model, meta)
         except (ValueError, TypeError) as e:
             raise InputError(None, str(e)) from None
-        return Planner(model, schedule, cfg)
+        if engine == "aoti":
+            if next(model.parameters()).device.type != "cpu":
+                raise InputError(None, "--engine aoti is the CPU runtime; on CUDA use --engine compile")
+            rt, _ = cpu_runtime(meta, model, planner, progress=None if getattr(args, "quiet", False) else
+                                (lambda name: print(f"compiling the deployable's CPU runtime (once per artifact and host): "
+                                                    f"stage {name}", file=sys.stderr, flush=True)))
+            return default_planner(model, meta, engine="aoti", runtime=rt)
+        return default_planner(model, meta, engine=engine) if engine != "eager" else planner
     defaults = getattr(args, "planner_defaults", None) or PLANNER_DEFAULTS
     opt = {k: (getattr(args, k, None) if getattr(args, k, None) is not None else v) for k, v in defaults.items()
            if k not in ("steps", "timesteps")}
@@ -380,7 +401,10 @@ def _planner_from_args(args, model, meta):
         schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
     except (ValueError, TypeError) as e:
         raise InputError(None, str(e)) from None
-    return Planner(model, schedule, cfg)
+    engine = _engine(args, model, meta)
+    if engine == "aoti":
+        raise InputError(None, "--engine aoti runs a deployable's compiled runtime; a checkpoint plans eager or with --engine compile")
+    return Planner(model, schedule, cfg, engine=engine)
 
 
 def _artifact_defaults(args, artifacts) -> None:
@@ -722,6 +746,10 @@ def _planner_args(p, sampler_note: str = "", guidance_note: str = "", selection_
     p.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default=None, help="guidance (default dynamic)" + guidance_note + art)
     p.add_argument("--selection", choices=("cost", "base"), default=None,
                    help="cost-based selection (default) or the first valid candidate" + selection_note + art)
+    p.add_argument("--engine", choices=("auto", "eager", "compile", "aoti"), default="auto",
+                   help="how the planning call runs: auto (default: a deployable on the CPU its compiled AOTInductor runtime, "
+                        "built once per artifact and host and cached; a checkpoint eager), eager (the reference), compile "
+                        "(torch.compile, Inductor), aoti (the deployable's runtime)")
 
 
 def _add_quantize(sub) -> None:
@@ -753,6 +781,9 @@ def _add_quantize(sub) -> None:
                                    "of one denoiser step. `sddt plan/evaluate --artifact OUT` run it.")
     x.add_argument("--quantized", type=Path, required=True, help="the directory `sddt quantize` wrote")
     x.add_argument("--out", type=Path, required=True, help="the artifact directory")
+    x.add_argument("--no-runtime", action="store_true",
+                   help="skip compiling the CPU planning runtime (AOTInductor, ~1-3 min on 2 cores; cached by the artifact's "
+                        "digest: a later --artifact command on the CPU builds it once if it is missing)")
     common(x)
     x.set_defaults(func=cmd_export)
 

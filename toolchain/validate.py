@@ -104,8 +104,10 @@ def _check_splits(data_dir: Path, closed_loop: bool, features: dict | None = Non
 
 def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, out: Path, student_path: Path | None = None,
              scenes: int = 32, runs: int = 20, closed_loop: bool = True, per_log: int = 2, duration: float = 15.0,
-             quiet: bool = False, seed: int = 0, host_profile: str | Path | None = None) -> dict:
-    from quant.artifact import artifact_dataset, load_artifact, planner_config
+             quiet: bool = False, seed: int = 0, host_profile: str | Path | None = None, engine: str = "auto") -> dict:
+    """engine: how the deployable plans for fidelity (auto: its compiled CPU runtime on the CPU,
+    built once per artifact and host and cached, else eager; eager: the reference)."""
+    from quant.artifact import artifact_dataset, cpu_runtime, default_planner, load_artifact, planner_config
     from quant.calibrate import ade_fde, plan_scenes
     from teacher.train import load_model
     from toolchain.dataset.loader import DriveDataset
@@ -135,10 +137,18 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     K = pcfg.num_candidates
     val = DriveDataset(data_dir, "val")
     idx = np.unique(np.linspace(0, len(val) - 1, min(scenes, len(val))).astype(np.int64))
+    if engine == "auto":
+        engine = "aoti" if next(deploy.parameters()).device.type == "cpu" else "eager"
+    if engine == "aoti":
+        rt, _ = cpu_runtime(manifest, deploy, default_planner(deploy, manifest))
+        dplanner = default_planner(deploy, manifest, engine="aoti", runtime=rt)
+    else:
+        dplanner = default_planner(deploy, manifest, engine=engine)
     tplans = plan_scenes(teacher, schedule, pcfg, val, idx, 16, seed)
-    dplans = plan_scenes(deploy, schedule, pcfg, val, idx, 16, seed)
+    dplans = plan_scenes(dplanner, schedule, pcfg, val, idx, 16, seed)
     ade, fde = ade_fde(dplans, tplans)
-    fidelity = {"open_loop": {"scenes": int(len(idx)), "split": "val", "teacher_sampler": f"DDIM-{len(deploy.timesteps)}",
+    fidelity = {"engine": engine,
+                "open_loop": {"scenes": int(len(idx)), "split": "val", "teacher_sampler": f"DDIM-{len(deploy.timesteps)}",
                               "candidates": K, "guidance": pcfg.guidance.mode, "selection": pcfg.selection.mode,
                               "ade_m": _summ(ade), "fde_m": _summ(fde)}}
     out = Path(out)
@@ -149,7 +159,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         from toolchain.evaluation.evaluate import evaluate
 
         res = evaluate({"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)),
-                        "deployable": SDDPlannerAdapter(Planner(deploy, schedule, pcfg))},
+                        "deployable": SDDPlannerAdapter(dplanner)},
                        data_dir, "test", mode="closed", duration=duration, per_log=per_log, seed=seed, quiet=quiet,
                        rollout_sink=lambda name, roll, rows: kept.__setitem__(name, (roll, rows)))
         figures += _closed_loop_figure(out, kept)

@@ -65,6 +65,19 @@ class _Sampler:
         except KeyError:
             raise ValueError(f"timestep {t} is not in this sampler's timesteps") from None
 
+    def alpha_bars(self, t: int) -> tuple[float, float]:
+        """(alpha_bar_t, alpha_bar_prev) as float64 Python numbers; alpha_bar_prev = 1 after the last step."""
+        prev = self.prev_timestep(t)
+        ac = self.schedule.alphas_cumprod
+        return float(ac[t]), (float(ac[prev]) if prev >= 0 else 1.0)
+
+    def coefficients(self, t: int) -> tuple[float, float, float]:
+        """(c_x0, c_eps, c_noise) of this sampler's update written through the (clipped, guided)
+        denoised estimate x0 and the eps consistent with it, eps = (x_t - sqrt(a_t) x0) / sqrt(1 - a_t):
+            x_prev = c_x0 x0 + c_eps eps + c_noise z
+        (equal to `step` in real arithmetic, tested; a planning call compiles this one form)."""
+        raise NotImplementedError
+
     def _alphas(self, t: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ac = self.schedule.alphas_cumprod
         prev = self.prev_timestep(t)
@@ -87,6 +100,15 @@ class DDPMSampler(_Sampler):
         if num_steps not in (None, T):
             raise ValueError(f"DDPM samples all {T} steps (got {num_steps}); use DDIM for fewer")
         self._set(list(range(T - 1, -1, -1)))
+
+    def coefficients(self, t: int) -> tuple[float, float, float]:
+        a_t, a_prev = self.alpha_bars(t)
+        beta = 1.0 - a_t / a_prev
+        coef_x0 = a_prev ** 0.5 * beta / (1.0 - a_t)
+        coef_xt = (1.0 - beta) ** 0.5 * (1.0 - a_prev) / (1.0 - a_t)
+        # mean = coef_x0 x0 + coef_xt x_t, with x_t = sqrt(a_t) x0 + sqrt(1 - a_t) eps
+        noise = 0.0 if self.prev_timestep(t) < 0 else ((1.0 - a_prev) / (1.0 - a_t) * beta) ** 0.5
+        return coef_x0 + coef_xt * a_t ** 0.5, coef_xt * (1.0 - a_t) ** 0.5, noise
 
     def step(self, eps: torch.Tensor, t: int, x: torch.Tensor, noise: torch.Tensor | None = None,
              clip_x0: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,6 +149,12 @@ class DDIMSampler(_Sampler):
         """Either a step count (with this sampler's spacing) or an explicit timestep list (the
         deployable stores its list and passes it here)."""
         self._set(list(timesteps) if timesteps is not None else ddim_timesteps(self.schedule.T, num_steps, self.spacing))
+
+    def coefficients(self, t: int) -> tuple[float, float, float]:
+        a_t, a_prev = self.alpha_bars(t)
+        sigma = self.eta * ((1.0 - a_prev) / (1.0 - a_t)) ** 0.5 * max(1.0 - a_t / a_prev, 0.0) ** 0.5
+        noise = sigma if self.eta > 0 and self.prev_timestep(t) >= 0 else 0.0
+        return a_prev ** 0.5, max(1.0 - a_prev - sigma ** 2, 0.0) ** 0.5, noise
 
     def step(self, eps: torch.Tensor, t: int, x: torch.Tensor, noise: torch.Tensor | None = None,
              clip_x0: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:

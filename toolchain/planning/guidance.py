@@ -32,6 +32,11 @@ and continue the sampler from the corrected estimate (the eps consistent with it
 sqrt(alpha_bar_prev) - sqrt(alpha_bar_t) sums to ~1 over any timestep list, so DDPM-1000 and
 DDIM-15 receive the same total guidance; eta sets its strength, and no waypoint moves more than
 `max_step` metres in one step.
+
+The gradient is closed-form (energy_grad: the collision and speed terms differentiated by hand,
+with the weights and v_desired held constant; _pullback: the chain rule through the linear
+whitening), so a guided step is plain tensor algebra with no autograd and no Python branch on a
+tensor value: the whole planning call can be captured as one graph (torch.compile / export).
 """
 
 from __future__ import annotations
@@ -136,7 +141,11 @@ def closing_speed(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
     in on each other as they reach their closest approach, -d(distance)/dt over the step before it
     (positive = approaching). It depends on the estimate, so a plan that drives into a stopped
     vehicle has a positive closing speed."""
-    d = agent_distances(x, ctx)                                              # (B, N, F)
+    return _closing_speed(agent_distances(x, ctx), ctx)
+
+
+def _closing_speed(d: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+    """closing_speed from the (B, N, F) distances of agent_distances."""
     d0 = ctx.agents_pos.norm(dim=-1)                                         # distance at t0 (ego at the origin)
     d_prev = torch.cat([d0[..., None], d[..., :-1]], -1)
     k = d.argmin(-1, keepdim=True)
@@ -144,16 +153,24 @@ def closing_speed(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
     return torch.where(ctx.agents_valid, v, torch.zeros_like(v))
 
 
-def weights(x: torch.Tensor, t: int, T: int, ctx: SceneContext, cfg: GuidanceConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """(w_collision, w_speed) per scene at diffusion step t, from the current estimate x (metres)."""
+def weights(x: torch.Tensor, u, ctx: SceneContext, cfg: GuidanceConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(w_collision, w_speed) per scene at diffusion step t, u = t / T (a float or a 0-d tensor),
+    from the current estimate x (metres)."""
+    if cfg.mode == "fixed":
+        return _weights(x, None, None, None, u, ctx, cfg)
+    return _weights(x, agent_distances(x, ctx), speeds(x), desired_speed(x, ctx), u, ctx, cfg)
+
+
+def _weights(x, d, v, vd, u, ctx: SceneContext, cfg: GuidanceConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """weights() from the estimate's agent distances d (B, N, F), speeds v and benchmark vd (B, F)."""
     if cfg.mode == "fixed":
         B = x.shape[0]
         return (torch.full((B,), cfg.fixed_weights[0], dtype=x.dtype, device=x.device),
                 torch.full((B,), cfg.fixed_weights[1], dtype=x.dtype, device=x.device))
-    alpha = cfg.alpha_max / 1.8 * (1 + 0.8 * t / T)
-    beta = cfg.beta_max * (1 - 0.6 * t / T)
-    d_min = agent_distances(x, ctx).amin(-1)                                   # (B, N), inf if invalid
-    v_rel = closing_speed(x, ctx)
+    alpha = cfg.alpha_max / 1.8 * (1 + 0.8 * u)
+    beta = cfg.beta_max * (1 - 0.6 * u)
+    d_min = d.amin(-1)                                                         # (B, N), inf if invalid
+    v_rel = _closing_speed(d, ctx)
     if cfg.v_max_rel > 0:
         v_max = torch.full_like(v_rel[:, :1], cfg.v_max_rel)
     else:  # the scene's largest closing speed among valid agents (each scene normalised to [0, 1])
@@ -161,8 +178,7 @@ def weights(x: torch.Tensor, t: int, T: int, ctx: SceneContext, cfg: GuidanceCon
     approach = (v_rel / v_max).clamp(min=0, max=1)
     term = torch.where(ctx.agents_valid, approach / (d_min + cfg.eps), torch.zeros_like(approach))
     w_c = alpha * term.sum(-1) * torch.exp(ctx.curvature / cfg.sigma_c)
-    vd = desired_speed(x, ctx)
-    dv = (speeds(x) - vd).mean(-1)
+    dv = (v - vd).mean(-1)
     w_s = beta * (dv.abs() / ctx.v_desired.clamp(min=0.1)).clamp(max=1.0) * (1 + cfg.gamma_rho * torch.exp(-ctx.density / cfg.sigma_rho))
     return w_c, w_s
 
@@ -172,28 +188,82 @@ def fused_energy(x: torch.Tensor, ctx: SceneContext, w_c: torch.Tensor, w_s: tor
     return (w_c * collision_energy(x, ctx, sigma_d) + w_s * speed_energy(x, ctx)) / total
 
 
-def guide(z0: torch.Tensor, to_metres, t: int, T: int, step_weight: float, ctx: SceneContext,
-          cfg: GuidanceConfig) -> tuple[torch.Tensor, dict]:
-    """Correct a denoised estimate z0 (model space) along -grad_z E(to_metres(z0)).
+def _segments(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., F, 2) -> the segments from the previous waypoint (the origin before the first) and their lengths."""
+    prev = torch.cat([torch.zeros_like(x[..., :1, :]), x[..., :-1, :]], dim=-2)
+    seg = x - prev
+    return seg, seg.norm(dim=-1)
 
-    The step is taken in the model's trajectory space (whitened principal coordinates), so the
-    correction in metres is grad_X E preconditioned by the trajectories' covariance: it moves the
-    plan along directions real trajectories vary in (smooth changes of speed and path) rather than
-    waypoint by waypoint. Returns (corrected z0, log of this step)."""
-    with torch.no_grad():
-        x0_m = to_metres(z0)
-        w_c, w_s = weights(x0_m, t, T, ctx, cfg)
-        e_c = collision_energy(x0_m, ctx, cfg.sigma_d)
-        e_s = speed_energy(x0_m, ctx)
-    log = {"t": t, "lambda": lam(t, T), "w_collision": w_c, "w_speed": w_s, "E_collision": e_c, "E_speed": e_s}
+
+def _energy_grad(diff, d, seg, n, vd, ctx: SceneContext, w_c, w_s, sigma_d: float) -> torch.Tensor:
+    """energy_grad from its pieces: diff = x - agents_future (M, N, F, 2), d its norms (inf for
+    invalid agents), seg / n the segments and their lengths, vd the benchmark speed (a constant)."""
+    # collision: d/dx_k exp(-|x_k - a_ik|^2 / s^2) = -2 / s^2 exp(.) (x_k - a_ik); exp(-inf^2) = 0
+    # weights invalid agents out without multiplying an inf by 0
+    e = torch.exp(-(d**2) / sigma_d**2)
+    g_col = (e[..., None] * diff).sum(1) * (-2.0 / sigma_d**2)
+    # speed: E = sum_k r_k^2, r_k = (|s_k| / DT - vd_k) / v_limit, s_k = x_k - x_{k-1};
+    # dE/ds_k = 2 r_k / (v_limit DT) s_k / |s_k| (0 at a zero-length segment, as autograd's norm gives)
+    limit = ctx.speed_limit[:, None]
+    r = (n / DT - vd) / limit
+    unit = seg / torch.where(n > 0, n, torch.ones_like(n))[..., None]
+    g_seg = (2.0 / DT) * (r / limit)[..., None] * unit
+    g_spd = g_seg - torch.cat([g_seg[..., 1:, :], torch.zeros_like(g_seg[..., :1, :])], dim=-2)
+    total = (w_c + w_s).clamp(min=1e-9)
+    return (w_c / total)[:, None, None] * g_col + (w_s / total)[:, None, None] * g_spd
+
+
+def energy_grad(x: torch.Tensor, ctx: SceneContext, w_c: torch.Tensor, w_s: torch.Tensor, sigma_d: float) -> torch.Tensor:
+    """d/dx of fused_energy(x, ctx, w_c, w_s, sigma_d).sum() in closed form (x (M, F, 2) metres;
+    the weights w_c, w_s (M,) and the benchmark speed desired_speed(x) held constant, as guidance
+    treats them). No autograd: it runs inside a captured graph."""
+    diff = x[:, None] - ctx.agents_future
+    d = torch.where(ctx.agents_valid[..., None], diff.norm(dim=-1), torch.full_like(diff[..., 0], float("inf")))
+    seg, n = _segments(x)
+    return _energy_grad(diff, d, seg, n, desired_speed(x, ctx), ctx, w_c, w_s, sigma_d)
+
+
+def _pullback(g: torch.Tensor, norm) -> torch.Tensor:
+    """A gradient in metres (..., F, 2) -> the gradient in the model's trajectory space: the
+    normaliser maps z to metres by flat(z) * traj_std @ traj_basis.T + traj_mean (traj_from_model),
+    so grad_z = (flat(g) @ traj_basis) * traj_std."""
+    flat = g.reshape(*g.shape[:-2], g.shape[-2] * g.shape[-1])
+    return ((flat @ norm.traj_basis) * norm.traj_std).reshape(g.shape)
+
+
+def _push(dz: torch.Tensor, norm) -> torch.Tensor:
+    """The move in metres of a model-space step dz (traj_from_model is linear; the mean cancels)."""
+    flat = dz.reshape(*dz.shape[:-2], dz.shape[-2] * dz.shape[-1])
+    return ((flat * norm.traj_std) @ norm.traj_basis.T).reshape(dz.shape)
+
+
+def guide(z0: torch.Tensor, norm, u, step_weight, ctx: SceneContext,
+          cfg: GuidanceConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Correct a denoised estimate z0 (model space) along -grad_z E(norm.traj_from_model(z0)).
+
+    u = t / T and step_weight are Python floats or 0-d tensors; norm is the model's Normalizer
+    (traj_from_model and its traj_mean / traj_basis / traj_std). The step is taken in the model's
+    trajectory space (whitened principal coordinates), so the correction in metres is grad_X E
+    preconditioned by the trajectories' covariance: it moves the plan along directions real
+    trajectories vary in (smooth changes of speed and path) rather than waypoint by waypoint.
+    Gradients are closed-form (energy_grad, _pullback): no autograd and no tensor-valued Python
+    branch, so the call can be captured in one graph. Returns (corrected z0, log of this step:
+    w_collision, w_speed, E_collision, E_speed, each (M,)); with guidance off (mode off or eta = 0)
+    nothing is computed and the log is empty."""
     if cfg.mode == "off" or cfg.eta == 0:
-        return z0, log
-    with torch.enable_grad():
-        z = z0.detach().requires_grad_(True)
-        energy = fused_energy(to_metres(z), ctx, w_c, w_s, cfg.sigma_d).sum()
-        (grad,) = torch.autograd.grad(energy, z)
-    dz = lam(t, T) * cfg.eta * step_weight * grad
-    with torch.no_grad():
-        moved = (to_metres(z0 - dz) - x0_m).norm(dim=-1).amax(-1)            # largest waypoint move (m)
-        scale = (cfg.max_step / moved.clamp(min=cfg.max_step)).reshape(-1, *([1] * (z0.dim() - 1)))
+        return z0, {}
+    x0_m = norm.traj_from_model(z0)
+    diff = x0_m[:, None] - ctx.agents_future                                 # (M, N, F, 2)
+    d = torch.where(ctx.agents_valid[..., None], diff.norm(dim=-1), torch.full_like(diff[..., 0], float("inf")))
+    seg, n = _segments(x0_m)
+    v = n / DT
+    vd = desired_speed(x0_m, ctx)
+    w_c, w_s = _weights(x0_m, d, v, vd, u, ctx, cfg)
+    e_c = torch.exp(-(d**2) / cfg.sigma_d**2).sum(dim=(1, 2))
+    e_s = (((v - vd) / ctx.speed_limit[:, None]) ** 2).sum(-1)
+    log = {"w_collision": w_c, "w_speed": w_s, "E_collision": e_c, "E_speed": e_s}
+    grad = _pullback(_energy_grad(diff, d, seg, n, vd, ctx, w_c, w_s, cfg.sigma_d), norm)
+    dz = (0.3 + 1.2 * u) * cfg.eta * step_weight * grad                     # lambda(t) = 0.3 + 1.2 t / T
+    moved = _push(dz, norm).norm(dim=-1).amax(-1)                            # largest waypoint move (m)
+    scale = (cfg.max_step / moved.clamp(min=cfg.max_step)).reshape(-1, *([1] * (z0.dim() - 1)))
     return z0 - dz * scale, log

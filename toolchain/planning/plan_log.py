@@ -119,7 +119,8 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
                             cands.append({"valid": ok, "cost": None if cost is None else round(cost, 5), "points": np.round(cw, 3).tolist()})
                         put("/plan/candidates", t, {"timestamp_ns": t, "frame_id": "map", "chosen": int(out.choice[j]), "candidates": cands})
                         steps = [{"t": int(s["t"]), "lambda": round(float(s["lambda"]), 5),
-                                  **{k: round(float(s[k][j]), 6) for k in ("w_collision", "w_speed", "E_collision", "E_speed")}}
+                                  **{k: round(float(s[k][j]), 6) for k in ("w_collision", "w_speed", "E_collision", "E_speed")
+                                     if k in s}}          # guidance off measures nothing: t and lambda only
                                  for s in out.guidance_log]
                         put("/plan/guidance", t, {"timestamp_ns": t, "mode": planner.cfg.guidance.mode, "steps": steps})
                         lines = [foxglove.line_strip(pw, (1.0, 0.2, 0.6, 1.0), 0.35)]

@@ -4,8 +4,10 @@ guidance at every step, feasibility post-processing and cost-based selection.
 Model protocol (teacher, student and the deployable all provide it):
     model.normalizer.inputs(batch) -> inp;  model.encoder(inp, style) -> cond  (model.encode does both;
         a model with only `encode` is run with normalisation inside the encoder stage)
-    model.repeat_cond(cond, K);  model.eps(x_t, t, cond)
-    model.normalizer.traj_to_model / traj_from_model (metres <-> model space)
+    model.prepare(cond, K) -> prep;  model.eps(x_t, t, prep, step=i)  (t: one timestep for all rows;
+        i: its index in the sampler's list, which the deployable's per-step INT8 scales need)
+    model.normalizer.traj_to_model / traj_from_model (metres <-> model space), traj_pullback (a
+        gradient in metres -> model space)
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ import torch
 
 from toolchain.diffusion.samplers import SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
-from toolchain.planning.guidance import GuidanceConfig, guide, step_weight
-from toolchain.planning.scene import scene_context
+from toolchain.planning.guidance import GuidanceConfig, guide, lam, step_weight
+from toolchain.planning.scene import SceneContext, scene_context
 from toolchain.planning.selection import SelectionConfig, make_feasible, select
 
 
@@ -52,12 +54,40 @@ class PlanOutput:
     trace: list[torch.Tensor] = field(default_factory=list)  # per step x0_hat (B, K, F, 2) in metres, if asked
 
 
+ENGINES = ("eager", "compile", "aoti")
+COEFS = ("sqrt_a", "sqrt_1ma", "c_x0", "c_eps", "c_noise", "u", "w")   # one row per denoising step
+
+
 class Planner:
-    def __init__(self, model, schedule: NoiseSchedule, cfg: PlannerConfig = PlannerConfig()):
+    """One planning call as four tensor functions, one per stage of the paper's Table VI:
+        input      scene_context + the normaliser       (batch, style) -> (ctx, ctx_k, inp)
+        encoder    encoder + the denoiser's prepare      (inp, style) -> prep
+        step       one denoising step with guidance     (x, noise, coef, i, t, prep, ctx_k) -> (x_prev, x0, log)
+        selection  feasibility + cost-based selection   (x, ctx_k, ctx) -> plan, candidates, costs
+    with no Python branch on a tensor value, no autograd and no per-candidate loop, so each is one
+    captured graph. `engine`: eager (the reference), compile (torch.compile, Inductor: C++ on the
+    CPU, Triton on CUDA; the step graph is compiled once and called for every timestep, the
+    timestep's constants being inputs) or aoti (the artifact's AOTInductor package, `runtime`)."""
+
+    def __init__(self, model, schedule: NoiseSchedule, cfg: PlannerConfig = PlannerConfig(), engine: str = "eager",
+                 runtime=None):
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        if (engine == "aoti") != (runtime is not None):
+            raise ValueError("the aoti engine runs a compiled runtime (and only it takes one)")
         self.model = model
         self.schedule = schedule
         self.cfg = cfg
         self.future = model.cfg.future
+        self.engine = engine
+        self.stages_eager = {"input": self.input_stage, "encoder": self.encoder_stage, "step": self.step_stage,
+                             "selection": self.selection_stage}
+        self.stages = dict(self.stages_eager)
+        if engine == "compile":
+            from toolchain.compile_cache import compiled
+            self.stages = {k: compiled(f) for k, f in self.stages.items()}
+        elif engine == "aoti":
+            self.stages = runtime.stages(self)
 
     def make_sampler(self, timesteps: list[int] | None = None):
         """The sampler; its timesteps are `timesteps`, else the model's own list when it fixes one
@@ -69,6 +99,54 @@ class Planner:
             s.set_timesteps(timesteps=timesteps)
         return s
 
+    def step_table(self, sampler) -> torch.Tensor:
+        """(S, len(COEFS)) float32: each step's constants, computed in float64 then rounded once."""
+        rows = []
+        for t in sampler.timesteps:
+            a_t, a_prev = sampler.alpha_bars(t)
+            c_x0, c_eps, c_noise = sampler.coefficients(t)
+            w = step_weight(self.cfg.guidance.weighting, a_t, a_prev)
+            rows.append([a_t ** 0.5, (1 - a_t) ** 0.5, c_x0, c_eps, c_noise, t / self.schedule.T, w])
+        return torch.tensor(rows, dtype=torch.float64).to(torch.float32)
+
+    # ---- the four stages: pure tensor functions --------------------------------------------------
+    def input_stage(self, batch: dict[str, torch.Tensor], style: torch.Tensor):
+        ctx = scene_context(batch, style, self.future)
+        split = hasattr(self.model, "encoder") and hasattr(self.model.normalizer, "inputs")
+        inp = self.model.normalizer.inputs(batch) if split else batch
+        return ctx, ctx.repeat(self.cfg.num_candidates), inp
+
+    def encoder_stage(self, inp: dict[str, torch.Tensor], style: torch.Tensor):
+        m = self.model
+        split = hasattr(m, "encoder") and hasattr(m.normalizer, "inputs")
+        return m.prepare(m.encoder(inp, style) if split else m.encode(inp, style), self.cfg.num_candidates)
+
+    def step_stage(self, x, noise, coef, i, t, prep, ctx_k: SceneContext):
+        """One denoising step: eps, the denoised estimate (clipped), guided in metres, the eps
+        consistent with it, the sampler's update. coef: this step's row of `step_table`; i its
+        index (a 0-d tensor: the deployable's per-step INT8 scales); t (1,) the timestep.
+        Returns (x_prev, x0, log (M, 4) or (M, 0))."""
+        sqrt_a, sqrt_1ma, c_x0, c_eps, c_noise, u, w = coef.unbind(0)
+        eps = self.model.eps(x, t, prep, step=i)
+        x0 = (x - sqrt_1ma * eps) / sqrt_a
+        if self.cfg.clip_x0 is not None:
+            x0 = x0.clamp(-self.cfg.clip_x0, self.cfg.clip_x0)
+        x0, log = guide(x0, self.model.normalizer, u, w, ctx_k, self.cfg.guidance)
+        eps = (x - sqrt_a * x0) / sqrt_1ma
+        x = c_x0 * x0 + c_eps * eps
+        if noise is not None:
+            x = x + c_noise * noise
+        logt = torch.stack([log[k] for k in LOG_KEYS], -1) if log else x.new_zeros(x.shape[0], 0)
+        return x, x0, logt
+
+    def selection_stage(self, x, ctx_k: SceneContext, ctx: SceneContext):
+        K = self.cfg.num_candidates
+        raw = self.model.normalizer.traj_from_model(x)
+        traj, valid, _ = make_feasible(raw, ctx_k.ego_speed, self.cfg.selection.limits)
+        sel = select(traj, valid, ctx_k, ctx, K, self.cfg.selection)
+        return raw, traj, valid, sel
+
+    # ---- the call ----------------------------------------------------------------------------------
     @torch.no_grad()
     def plan(self, batch: dict[str, torch.Tensor], style: torch.Tensor | None = None, seed: int = 0,
              timesteps: list[int] | None = None, record_trace: bool = False, stage=None) -> PlanOutput:
@@ -81,47 +159,37 @@ class Planner:
         K, F = self.cfg.num_candidates, self.future
         B = style.shape[0]
         device = batch["ego_hist"].device
-        model = self.model
+        f = self.stages
         with stage("input"):
-            ctx = scene_context(batch, style, F)
-            ctx_k = ctx.repeat(K)
-            split = hasattr(model, "encoder") and hasattr(model.normalizer, "inputs")
-            inp = model.normalizer.inputs(batch) if split else None
+            ctx, ctx_k, inp = f["input"](batch, style)
         with stage("encoder"):
-            cond = model.repeat_cond(model.encoder(inp, style) if split else model.encode(batch, style), K)
+            prep = f["encoder"](inp, style)
         with stage("denoise"):
             sampler = self.make_sampler(timesteps)
+            table = self.step_table(sampler).to(device)
+            stochastic = bool((table[:, COEFS.index("c_noise")] != 0).any())   # DDIM eta = 0: no noise drawn
             g = torch.Generator(device="cpu").manual_seed(int(seed))
             x = torch.randn(B * K, F, 2, generator=g).to(device)
-            ac = self.schedule.alphas_cumprod
             log, trace = [], []
-            for t in sampler.timesteps:
-                tt = torch.full((B * K,), t, dtype=torch.long, device=device)
-                eps = model.eps(x, tt, cond)
-                a_t = ac[t].item()
-                prev = sampler.prev_timestep(t)
-                a_prev = ac[prev].item() if prev >= 0 else 1.0
-                # denoised estimate, guided in metres, then the eps consistent with it
-                x0 = (x - (1 - a_t) ** 0.5 * eps) / a_t ** 0.5
-                if self.cfg.clip_x0 is not None:
-                    x0 = x0.clamp(-self.cfg.clip_x0, self.cfg.clip_x0)
-                x0, step_log = guide(x0, model.normalizer.traj_from_model, t, self.schedule.T,
-                                     step_weight(self.cfg.guidance.weighting, a_t, a_prev), ctx_k, self.cfg.guidance)
-                eps = (x - a_t ** 0.5 * x0) / (1 - a_t) ** 0.5
-                noise = torch.randn(x.shape, generator=g).to(device)
-                x, _ = sampler.step(eps, t, x, noise=noise)
-                log.append({k: (v.view(B, K).mean(1) if torch.is_tensor(v) else v) for k, v in step_log.items()})
+            for i, t in enumerate(sampler.timesteps):
+                noise = torch.randn(x.shape, generator=g).to(device) if stochastic else None
+                x, x0, lg = f["step"](x, noise, table[i], torch.tensor(i, device=device),
+                                      torch.tensor([t], device=device), prep, ctx_k)
+                entry = {"t": t, "lambda": lam(t, self.schedule.T)}
+                if lg.shape[-1]:
+                    means = lg.view(B, K, -1).mean(1)
+                    entry.update({k: means[:, j] for j, k in enumerate(LOG_KEYS)})
+                log.append(entry)
                 if record_trace:
-                    trace.append(model.normalizer.traj_from_model(x0).view(B, K, F, 2).clone())
+                    trace.append(self.model.normalizer.traj_from_model(x0).view(B, K, F, 2).clone())
         with stage("selection"):
-            raw = model.normalizer.traj_from_model(x)
-            traj, valid, _ = make_feasible(raw, ctx_k.ego_speed, self.cfg.selection.limits)
-            sel = select(traj, valid, ctx_k, ctx, K, self.cfg.selection)
+            raw, traj, valid, sel = f["selection"](x, ctx_k, ctx)
             out = PlanOutput(plan=sel["plan"], candidates=traj.view(B, K, F, 3), valid=valid.view(B, K), choice=sel["choice"],
                              fallback=sel["fallback"], cost=sel["cost"], raw=raw.view(B, K, F, 2), guidance_log=log, trace=trace)
         return out
 
 
+LOG_KEYS = ("w_collision", "w_speed", "E_collision", "E_speed")
 STAGES = ("input", "encoder", "denoise", "selection")
 
 

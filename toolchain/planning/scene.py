@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.utils._pytree as pytree
 
 DT = 0.1  # s between waypoints (10 Hz)
 STYLE_SPEED_FACTOR = (1.1, 1.0, 0.85)  # v_desired / v_limit: aggressive (the paper's 1.1), normal, conservative
@@ -31,6 +32,10 @@ class SceneContext:
 
     def repeat(self, k: int) -> "SceneContext":
         return SceneContext(**{f: getattr(self, f).repeat_interleave(k, dim=0) for f in self.__dataclass_fields__})
+
+
+# a pytree node, so a planning stage that takes or returns a context can be exported (torch.export)
+pytree.register_dataclass(SceneContext, serialized_type_name="sddt.SceneContext")
 
 
 def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: int, speed_factor=STYLE_SPEED_FACTOR) -> SceneContext:

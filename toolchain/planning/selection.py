@@ -75,23 +75,33 @@ def make_feasible(x: torch.Tensor, v0: torch.Tensor, lim: FeasibilityLimits) -> 
     ds = seg.norm(dim=-1)
     raw_heading = torch.atan2(seg[..., 1], seg[..., 0])
     v = ds / DT
-    out = torch.zeros(M, F, 3, dtype=x.dtype, device=x.device)
-    px = torch.zeros(M, dtype=x.dtype, device=x.device)
-    py = torch.zeros_like(px)
-    th = torch.zeros_like(px)
+    moving = ds > 0.02                                  # else the heading is kept
+    # the speed recurrence (rate limits on the previous speed) does not depend on the heading
     vp = v0.to(x.dtype).clamp(min=0.0)
-    for k in range(F):
-        vk = torch.minimum(torch.maximum(v[:, k], vp + lim.a_min * DT), vp + lim.a_max * DT).clamp(0.0, lim.v_max)
-        moving = ds[:, k] > 0.02
-        target = torch.where(moving, raw_heading[:, k], th)
-        step_len = vk * DT
-        kmax = torch.minimum(torch.full_like(vk, lim.kappa_max), lim.yaw_rate_max / vk.clamp(min=0.1))
-        dth = _wrap(target - th).clamp(min=-(kmax * step_len), max=kmax * step_len)
-        th = th + dth
-        px = px + step_len * torch.cos(th)
-        py = py + step_len * torch.sin(th)
-        out[:, k, 0], out[:, k, 1], out[:, k, 2] = px, py, th
-        vp = vk
+    vs = []
+    for vk in v.unbind(1):
+        vp = torch.minimum(torch.maximum(vk, vp + lim.a_min * DT), vp + lim.a_max * DT).clamp(0.0, lim.v_max)
+        vs.append(vp)
+    vc = torch.stack(vs, 1)                              # (M, F) corrected speeds
+    step_len = vc * DT
+    kmax = (lim.yaw_rate_max / vc.clamp(min=0.1)).clamp(max=lim.kappa_max)
+    turn = kmax * step_len                               # largest heading change per step
+    # the heading recurrence: towards the segment's heading when moving, limited by the curvature
+    th = torch.zeros(M, dtype=x.dtype, device=x.device)
+    ths = []
+    for mk, hk, lk in zip(moving.unbind(1), raw_heading.unbind(1), turn.unbind(1)):
+        target = torch.where(mk, hk, th)
+        th = th + _wrap(target - th).clamp(min=-lk, max=lk)
+        ths.append(th)
+    heading = torch.stack(ths, 1)
+    step = torch.stack([step_len * torch.cos(heading), step_len * torch.sin(heading)], -1)
+    # positions: a sequential float sum (cumsum accumulates differently, so it would not be bit-identical)
+    p = torch.zeros(M, 2, dtype=x.dtype, device=x.device)
+    ps = []
+    for sk in step.unbind(1):
+        p = p + sk
+        ps.append(p)
+    out = torch.cat([torch.stack(ps, 1), heading[..., None]], -1)
     corr = (out[..., :2] - xs).norm(dim=-1).amax(-1)
     valid = finite & (corr <= lim.max_correction)
     return out, valid, torch.where(finite, corr, torch.full_like(corr, float("inf")))
@@ -142,14 +152,17 @@ def controlled_stop(ctx: SceneContext, F: int, decel: float) -> torch.Tensor:
     pb = path.gather(1, idx[..., None].expand(-1, -1, 2))
     pts = pa + (pb - pa) * f[..., None]
     # offset so the stop starts at the ego (the path may pass beside it)
-    start = path[torch.arange(B), nearest]
+    start = path.gather(1, nearest[:, None, None].expand(-1, 1, 2))[:, 0]
     pts = pts - start[:, None] + 0.0
     d = torch.diff(torch.cat([torch.zeros_like(pts[:, :1]), pts], 1), dim=1)
     heading = torch.atan2(d[..., 1], d[..., 0])
-    heading = torch.where(d.norm(dim=-1) > 1e-4, heading, torch.zeros_like(heading))
-    # headings of a stopped vehicle keep the last moving value
-    for k in range(1, F):
-        heading[:, k] = torch.where(d[:, k].norm(dim=-1) > 1e-4, heading[:, k], heading[:, k - 1])
+    moving = d.norm(dim=-1) > 1e-4
+    heading = torch.where(moving, heading, torch.zeros_like(heading))
+    # headings of a stopped vehicle keep the last moving value (0 before the first): the heading at
+    # the last moving waypoint at or before k
+    k = torch.arange(F, device=path.device).expand(B, F)
+    last = torch.where(moving, k, torch.zeros_like(k)).cummax(1).values
+    heading = heading.gather(1, last)
     return torch.cat([pts, heading[..., None]], -1)
 
 
@@ -166,7 +179,7 @@ def select(traj: torch.Tensor, valid: torch.Tensor, ctx_rep: SceneContext, ctx: 
         idx = torch.arange(K, device=traj.device).expand(B, K)
         choice = torch.where(valid.view(B, K), idx, torch.full_like(idx, K)).amin(1).clamp(max=K - 1)
     any_valid = valid.view(B, K).any(1)
-    chosen = traj.view(B, K, F, 3)[torch.arange(B), choice]
+    chosen = traj.view(B, K, F, 3).gather(1, choice[:, None, None, None].expand(B, 1, F, 3))[:, 0]
     stop = controlled_stop(ctx, F, cfg.fallback_decel)
     plan = torch.where(any_valid[:, None, None], chosen, stop)
     return {"plan": plan, "choice": torch.where(any_valid, choice, torch.full_like(choice, -1)), "fallback": ~any_valid,

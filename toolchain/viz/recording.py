@@ -192,7 +192,9 @@ def record_planning(path: str | Path, log, features, planners: dict, style: str,
                         lat[n][s].append(acc.get(s, 0.0))
                     gl = out.guidance_log
                     for key in ("w_collision", "w_speed"):
-                        rec.log(f"guidance/{n}/mean_{key}", rr.Scalars([float(np.mean([float(g[key][0]) for g in gl]))]))
+                        vals = [float(g[key][0]) for g in gl if key in g]     # none with guidance off
+                        if vals:
+                            rec.log(f"guidance/{n}/mean_{key}", rr.Scalars([float(np.mean(vals))]))
                     if n != names[0]:
                         d = float(np.linalg.norm(pw - plans[names[0]], axis=1).mean())
                         rec.log(f"fidelity/{n}/ade_to_teacher", rr.Scalars([d]))
@@ -228,7 +230,8 @@ def _log_denoising(rec, log, fr, n, color, out, origin, heading, counts, snapsho
         rec.log(f"world/{n}/denoising", rr.LineStrips3D([_xyz(from_ego(p, origin, heading), 0.12) for p in pts],
                                                         colors=color, radii=0.07))
         for key in ("w_collision", "w_speed"):
-            rec.log(f"guidance/{n}/{key}", rr.Scalars([float(g[key][0])]))
+            if key in g:                                # guidance off logs no weights
+                rec.log(f"guidance/{n}/{key}", rr.Scalars([float(g[key][0])]))
         counts["denoising_steps"] += 1
     rec.reset_time()
 

@@ -1,0 +1,41 @@
+"""torch.compile for the planning stages, with Inductor's caches in one per-user place.
+
+Inductor on the CPU generates C++ and compiles it with gcc: a cold compile of the planning stages
+costs tens of seconds on two cores. Its FX-graph and AOTAutograd caches (on by default) make a
+second process's compile of the same graphs a cache hit; `cache_dir()` puts them under
+~/.cache/sddt/inductor (or $SDDT_CACHE/inductor) instead of /tmp, so they survive a reboot. A
+TORCHINDUCTOR_CACHE_DIR the user set wins.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+
+def sddt_cache() -> Path:
+    return Path(os.environ.get("SDDT_CACHE") or Path.home() / ".cache" / "sddt")
+
+
+def cache_dir() -> Path:
+    d = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if not d:
+        d = str(sddt_cache() / "inductor")
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = d
+    Path(d).mkdir(parents=True, exist_ok=True)
+    return Path(d)
+
+
+# Inductor elides a downcast-upcast pair (x.half().float()) inside a fused kernel unless told not
+# to; the deployable's FP16 emulation is exactly such pairs, and without them 4 of 32 scenes planned
+# up to 0.27 m away from the eager deployable (measured). With them: 8e-6 m.
+INDUCTOR_OPTIONS = {"emulate_precision_casts": True}
+
+
+def compiled(fn):
+    """`fn` under torch.compile (Inductor), its caches in `cache_dir()`. Shapes start static and
+    the batch dimension turns dynamic on the first call with another batch size (one recompile)."""
+    cache_dir()
+    return torch.compile(fn, options=dict(INDUCTOR_OPTIONS))
