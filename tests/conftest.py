@@ -12,6 +12,17 @@ from toolchain.dataset.build import BuildConfig, build
 from toolchain.synth.config import SynthConfig
 from toolchain.synth.generate import synth
 
+@pytest.fixture(scope="session", autouse=True)
+def _sddt_cache(tmp_path_factory):
+    """One compile cache for the suite (the compiled planners, Inductor's caches), not the user's
+    ~/.cache/sddt: subprocess CLI calls inherit it, so an artifact's runtime is compiled once."""
+    import os
+
+    os.environ["SDDT_CACHE"] = str(tmp_path_factory.mktemp("sddt-cache"))
+    os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+    yield
+
+
 # 45 logs of 20 s: 15 scenes, each driven in the three styles (enough for the style statistics).
 TEST_SYNTH = SynthConfig(seed=1234, minutes=15.0, log_seconds=20.0)
 

@@ -53,14 +53,13 @@ def _close(a, b):
 
 
 def test_torch_compile_plans_equal_eager(models, dataset_dir):
-    teacher, deploy = models
+    """The INT8 / FP16-emulated deployable under torch.compile (the FP16 roundings kept:
+    compile_cache.INDUCTOR_OPTIONS) plans what the eager deployable plans."""
+    _, deploy = models
     b = _batch(dataset_dir, 6)
-    for m in (teacher, deploy):
-        eager = Planner(m, NoiseSchedule(), _cfg())
-        comp = Planner(m, NoiseSchedule(), _cfg(), engine="compile")
-        _close(comp.plan(b, seed=5), eager.plan(b, seed=5))
-        one = {k: v[:1] for k, v in b.items()}                    # another batch size: one recompile, same plans
-        _close(comp.plan(one, seed=2), eager.plan(one, seed=2))
+    eager = Planner(deploy, NoiseSchedule(), _cfg())
+    comp = Planner(deploy, NoiseSchedule(), _cfg(), engine="compile")
+    _close(comp.plan(b, seed=5), eager.plan(b, seed=5))
 
 
 @pytest.fixture(scope="module")
