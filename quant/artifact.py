@@ -28,6 +28,11 @@ planner section (sampler, steps, timesteps, candidates K, guidance, selection) i
 how the deployable plans; the DDIM timesteps are the student's `deploy.timesteps`.
 The deployable's own loader reads the safetensors and the manifest; the .pt2 programs are for a
 TensorRT-class runtime on the target (they are hashed like every file, and checked at export).
+CPU RUNTIME (sddt export, then cached) the planning call compiled for this host: an AOTInductor
+                                    package of the planner's four stages with a dynamic scene count,
+                                    in ~/.cache/sddt/runtime/<artifact digest>-<modes>-<torch>-<ISA>/
+                                    with its SHA-256 in runtime.json (verified on every load). Host
+                                    machine code, so not part of the portable artifact.
 """
 
 from __future__ import annotations
