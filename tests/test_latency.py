@@ -291,8 +291,8 @@ def test_replay_prices_every_op_and_applies_the_glue_per_op(tiny, tmp_path):
     assert b["total_ms"] - a["total_ms"] == pytest.approx(plain * 2.0e-3, rel=1e-3)
     views = sum(1 for o in trace.ops if o.kind == "view")
     assert views > 0 and a["stages"]["denoise"]["replayed"] == a["stages"]["denoise"]["ops"]
-    # the guidance's gradient runs under autograd: its ops carry the flag and the autograd glue
-    assert any(o.autograd for o in trace.ops if o.stage == "denoise")
+    # the guidance's gradient is closed-form (issue #17): no op of the planning call runs under autograd
+    assert not any(o.autograd for o in trace.ops)
     with pytest.raises(ValueError):
         price_replay(trace, load_profile("orin-agx-64gb-maxn"), table)
 
