@@ -22,6 +22,8 @@ import torch
 import torch.utils._pytree as pytree
 from torch import nn
 
+from toolchain.planning.planner import COEFS
+
 STAGE_NAMES = ("input", "encoder", "step", "selection")
 B_EXAMPLE = 3          # scenes in the example the stages are exported with (not 1: export specialises size-1 dims)
 MAX_SCENES = 4096
@@ -39,7 +41,7 @@ def stage_examples(planner, batch: dict[str, torch.Tensor]) -> dict[str, tuple]:
         table = planner.step_table(sampler)
         K, F = planner.cfg.num_candidates, planner.future
         x = torch.randn(style.shape[0] * K, F, 2, generator=torch.Generator().manual_seed(0)).to(style.device)
-        stochastic = bool((table[:, 4] != 0).any())
+        stochastic = bool((table[:, COEFS.index("c_noise")] != 0).any())
         noise = torch.randn(x.shape, generator=torch.Generator().manual_seed(1)).to(x.device) if stochastic else None
         dev = style.device
         step_args = (x, noise, table[0].to(dev), torch.tensor(0, device=dev), torch.tensor([sampler.timesteps[0]], device=dev),
