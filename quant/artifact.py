@@ -325,8 +325,10 @@ def canonical(obj: dict) -> str:
 def export(quantized: str | Path, out_dir: str | Path, quiet: bool = False, runtime: bool = True) -> dict:
     """Write the deployable artifact; then (runtime) compile its CPU planning runtime into the
     cache (`cpu_runtime`), so no later command pays that compile."""
+    from toolchain.compile_cache import default_engine
+
     s = _export(quantized, out_dir, quiet)
-    if runtime:
+    if runtime and default_engine() != "eager":
         t0 = time.perf_counter()
         model, manifest = load_artifact(out_dir, int8_kernel="int", fp16="emulate")
         _, rec = cpu_runtime(manifest, model, default_planner(model, manifest), progress=None if quiet else

@@ -14,12 +14,15 @@ from toolchain.synth.generate import synth
 
 @pytest.fixture(scope="session", autouse=True)
 def _sddt_cache(tmp_path_factory):
-    """One compile cache for the suite (the compiled planners, Inductor's caches), not the user's
+    """SDDT_ENGINE=eager, and one compile cache for the suite (the compiled planners, Inductor's caches), not the user's
     ~/.cache/sddt: subprocess CLI calls inherit it, so an artifact's runtime is compiled once."""
     import os
 
     os.environ["SDDT_CACHE"] = str(tmp_path_factory.mktemp("sddt-cache"))
     os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+    # the CLI tests plan eagerly (every artifact would otherwise compile its runtime, 1-2 min each):
+    # tests/test_compiled.py tests the compiled engines, tests/test_install.py the CLI with its default
+    os.environ["SDDT_ENGINE"] = "eager"
     yield
 
 

@@ -43,7 +43,9 @@ def installed(tmp_path_factory):
     site = _site_packages(venv)
     deps = sorted({sysconfig.get_path("purelib"), sysconfig.get_path("platlib")})
     (site / "_dev_venv_dependencies.pth").write_text("".join(d + "\n" for d in deps))
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
+    # a new user's environment: no SDDT_ENGINE (the suite's eager default), so the smoke pipeline below
+    # compiles the deployable's CPU runtime at export and validates through it
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME", "SDDT_ENGINE")}
     env.update(XDG_CACHE_HOME=str(root / "cache"), HOME=str(root / "home"), PYTHONDONTWRITEBYTECODE="1")
     py = venv / "bin" / "python"
     r = subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index", "--ignore-installed",

@@ -348,7 +348,11 @@ PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", 
 def _engine(args, model, meta) -> str:
     """--engine auto: a deployable on the CPU runs its compiled runtime (aoti), on CUDA torch.compile;
     a teacher or student checkpoint the eager reference."""
+    from toolchain.compile_cache import default_engine
+
     e = getattr(args, "engine", None) or "auto"
+    if e == "auto":
+        e = default_engine()
     if e != "auto":
         return e
     if meta.get("kind") != "sdd-deployable":

@@ -39,3 +39,14 @@ def compiled(fn):
     the batch dimension turns dynamic on the first call with another batch size (one recompile)."""
     cache_dir()
     return torch.compile(fn, options=dict(INDUCTOR_OPTIONS))
+
+
+def default_engine() -> str:
+    """What `--engine auto` means here: $SDDT_ENGINE (eager | compile | aoti) when set, else auto
+    (a deployable on the CPU: its compiled runtime). SDDT_ENGINE=eager also makes `sddt export` skip
+    the runtime compile (machines that only check artifacts; the test suite, which compiles once)."""
+    e = os.environ.get("SDDT_ENGINE", "auto") or "auto"
+    if e not in ("auto", "eager", "compile", "aoti"):
+        from toolchain.errors import InputError
+        raise InputError(None, f"SDDT_ENGINE must be auto, eager, compile or aoti, got {e!r}")
+    return e

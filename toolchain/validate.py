@@ -138,6 +138,10 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     val = DriveDataset(data_dir, "val")
     idx = np.unique(np.linspace(0, len(val) - 1, min(scenes, len(val))).astype(np.int64))
     if engine == "auto":
+        from toolchain.compile_cache import default_engine
+
+        engine = default_engine()
+    if engine == "auto":
         engine = "aoti" if next(deploy.parameters()).device.type == "cpu" else "eager"
     if engine == "aoti":
         rt, _ = cpu_runtime(manifest, deploy, default_planner(deploy, manifest))
