@@ -4,6 +4,10 @@ Both are pure functions of (eps, t, x, noise); guidance is applied by the caller
 guided eps (toolchain/planning/planner.py). The previous timestep always comes from the stored
 `timesteps` list (never `t - T // n`: two sources of truth for one fact is the diffusers bug
 #12633 / #11347), and after the last entry alpha_bar_prev = 1.
+
+Each sampler also gives `coefficients(t) -> (c_x0, c_eps, c_noise)`: its update written through the
+(clipped, guided) denoised estimate x0 and the eps consistent with it, x_prev = c_x0 x0 + c_eps eps +
+c_noise z (equal to `step` in real arithmetic, tested; the planning call compiles this one form).
 """
 
 from __future__ import annotations
@@ -70,13 +74,6 @@ class _Sampler:
         prev = self.prev_timestep(t)
         ac = self.schedule.alphas_cumprod
         return float(ac[t]), (float(ac[prev]) if prev >= 0 else 1.0)
-
-    def coefficients(self, t: int) -> tuple[float, float, float]:
-        """(c_x0, c_eps, c_noise) of this sampler's update written through the (clipped, guided)
-        denoised estimate x0 and the eps consistent with it, eps = (x_t - sqrt(a_t) x0) / sqrt(1 - a_t):
-            x_prev = c_x0 x0 + c_eps eps + c_noise z
-        (equal to `step` in real arithmetic, tested; a planning call compiles this one form)."""
-        raise NotImplementedError
 
     def _alphas(self, t: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ac = self.schedule.alphas_cumprod
