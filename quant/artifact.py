@@ -558,20 +558,14 @@ def load_artifact(path: str | Path, int8_kernel: str = "emulate", fp16: str = "e
 RUNTIME_FILE, RUNTIME_RECORD = "runtime.pt2", "runtime.json"
 
 
-def _host_isa() -> str:
-    try:
-        from torch._inductor.cpu_vec_isa import pick_vec_isa
-        return "_".join(str(pick_vec_isa()).split()) or "scalar"
-    except Exception:  # noqa: BLE001 - an unknown ISA is a key, not an error
-        return "unknown"
-
-
 def runtime_key(manifest: dict, model: DeployModel) -> str:
     """What the compiled runtime depends on: the artifact (its digest), the run-time modes of its
     layers, the torch that compiled it and this CPU's vector ISA."""
+    from toolchain.compile_cache import host_isa
+
     st = model.state
     return (f"{manifest['manifest_sha256'][:24]}-{st.int8_kernel}-{st.fp16}-torch{torch.__version__.replace('+', '_')}"
-            f"-{_host_isa()}")
+            f"-{host_isa()}")
 
 
 def cpu_runtime(manifest: dict, model: DeployModel, planner, build: bool = True, progress=None):
@@ -580,7 +574,7 @@ def cpu_runtime(manifest: dict, model: DeployModel, planner, build: bool = True,
     the default one). The package's SHA-256 is recorded beside it and verified on every load; it is
     not part of the artifact because it is this host's machine code (the artifact is the portable
     contract, and its digest stays a function of the pipeline's inputs). Returns (runtime, record)."""
-    from toolchain.compile_cache import sddt_cache
+    from toolchain.compile_cache import host_isa, sddt_cache
     from toolchain.planning.runtime import B_EXAMPLE, AotiRuntime, build_runtime
 
     key = runtime_key(manifest, model)
@@ -598,7 +592,7 @@ def cpu_runtime(manifest: dict, model: DeployModel, planner, build: bool = True,
             rec = build_runtime(planner, ex, tmp / RUNTIME_FILE, progress=progress)
             rec.update({"kind": "sdd-cpu-runtime", "manifest_sha256": manifest["manifest_sha256"],
                         "sha256": sha256_file(tmp / RUNTIME_FILE), "bytes": (tmp / RUNTIME_FILE).stat().st_size,
-                        "torch": torch.__version__, "isa": _host_isa(), "int8_kernel": model.state.int8_kernel,
+                        "torch": torch.__version__, "isa": host_isa(), "int8_kernel": model.state.int8_kernel,
                         "fp16": model.state.fp16, "build_s": round(time.perf_counter() - t0, 1),
                         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
             write_json(tmp / RUNTIME_RECORD, rec)

@@ -128,3 +128,24 @@ def test_the_cached_runtime_is_reused_and_verified(models, aoti):
             cpu_runtime(MANIFEST, deploy, eager)
     finally:
         (d / "runtime.pt2").write_bytes(data)
+
+
+def test_the_compiled_host_model_prices_the_runtimes_stage_calls(models, dataset_dir, aoti, tmp_path):
+    """validate's host check of the compiled runtime: measured stages beside the compiled-path
+    model's prediction, with one program call per stage and one per denoising step."""
+    from test_latency import COMPILED, HOST_TOML
+
+    from toolchain.latency.profiles import load_profile
+    from toolchain.validate import host_check_compiled
+
+    _, deploy, _ = models
+    _, rt, _ = aoti
+    p = tmp_path / "host.toml"
+    p.write_text(HOST_TOML.replace("GLUE", "0.0") + COMPILED)
+    planner = Planner(deploy, NoiseSchedule(), _cfg(), engine="aoti", runtime=rt)
+    h = host_check_compiled(planner, deploy, NoiseSchedule(), _cfg(), _batch(dataset_dir, 1), load_profile(p), runs=2)
+    st = h["predicted"]["stages"]
+    assert h["engine"] == "aoti" and set(st) == {"input", "encoder", "denoise", "selection"}
+    assert [st[s]["calls"] for s in ("input", "encoder", "denoise", "selection")] == [1, 1, 15, 1]
+    assert st["denoise"]["gemms"] > 0 and st["denoise"]["eager_ops"] > 0      # the per-step Python glue runs eagerly
+    assert set(h["relative_error"]) == {"input", "encoder", "denoise", "selection", "total"}

@@ -5,6 +5,7 @@ a source for each number, gate logic (fail closed, baseline regression both ways
 import math
 import xml.etree.ElementTree as ET
 
+import numpy as np
 import pytest
 import torch
 
@@ -326,7 +327,7 @@ def fake_calibration(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     calls = []
 
-    def fake(quiet=True):
+    def fake(quiet=True, **kw):
         calls.append(1)
         return dict(FAKE_MEASUREMENT, glue_us=FAKE_MEASUREMENT["glue_us"] + len(calls))   # each measurement differs
 
@@ -413,3 +414,78 @@ def test_pipeline_validate_key_hashes_the_host_calibration_in_the_run_dir(tmp_pa
     with pytest.raises(InputError, match="not a host"):
         Pipeline(replace(cfg, validate=replace(cfg.validate, host_profile="orin-nx-16gb")), tmp_path / "r3").key("validate", digests)
     assert _snapshot(shipped_profile_dir()) == before
+
+
+# ---- the compiled path's host model (issue #17) -------------------------------------------------------
+COMPILED = "\n[compiled]\n" + "\n".join(f'{k} = {{ value = {v}, source = "hand" }}' for k, v in
+                                        (("call_us", 10.0), ("leaf_us", 1.0), ("kernel_us", 2.0), ("gemm_us", -1.0), ("fusion", 0.5)))
+
+
+def test_compiled_kernels_are_matrix_products_and_the_fused_runs_between_them(tmp_path):
+    """An oracle: a program of mm, three pointwise ops, a view, mm, a reduction is two extern
+    matrix products and two fused kernels; views cost nothing; ops outside the program are eager."""
+    from toolchain.latency.compiled import kernels, price_compiled
+    from toolchain.latency.model import tracing
+
+    def prog(x, w):
+        y = torch.relu(x @ w) * 2.0 + 1.0          # mm | relu, mul, add
+        u = y.t().contiguous().t() @ w             # view, copy (fused), view | mm
+        return u.sum(-1)                           # sum
+
+    x, w = torch.randn(8, 4), torch.randn(4, 4)
+    with torch.no_grad(), tracing([]) as (trace, stage):
+        with stage("denoise"):
+            f = trace.programs({"step": prog})["step"]
+            f(x, w)
+            f(x, w)
+            (x + 1).exp()                          # eager glue between calls: two ops outside any program
+    calls = kernels(trace)
+    assert set(calls) == {"step#0", "step#1", ""}
+    c = calls["step#0"]
+    assert [op.name for op in c["gemms"]] == ["mm", "mm"]
+    assert [[op.name for op in k] for k in c["fused"]] == [["relu", "mul", "add", "clone"], ["sum"]]
+    assert c["views"] == 2 and [op.name for op in calls[""]["ops"]] == ["add", "exp"]
+    assert trace.scope.leaves["step#0"] == 3                       # x, w in; u out
+    # priced, every op replayed at 5 us, the floor 1 us: per call 10 + 1 x 3 tensors + 2 x 2 kernels
+    # + 0.5 x 5 fused ops x (5 - 1) us of eager compute + 2 products x (5 - 1) us
+    p = tmp_path / "host.toml"
+    p.write_text(HOST_TOML.replace("GLUE", "0.0") + COMPILED)
+    table = [5e-6] * 64
+    for op in trace.ops:
+        op.sig = 0
+    r = price_compiled(trace, load_profile(p), table, floor_s=1e-6)
+    per_call = 10 + 3 + 2 * 2 + 0.5 * 5 * 4 + 2 * (5 - 1)
+    eager = 2 * (5 + 0.0)                                           # two eager ops at their replay (glue 0)
+    assert r["stages"]["denoise"]["ms"] == pytest.approx((2 * per_call + eager) * 1e-3, abs=6e-5)   # ms to 4 decimals
+    assert r["stages"]["denoise"]["calls"] == 2 and r["stages"]["denoise"]["eager_ops"] == 2
+    with pytest.raises(ValueError, match="compiled"):
+        price_compiled(trace, _host(tmp_path, 0.0), table)          # a host profile calibrated without [compiled]
+
+
+def test_compiled_constants_fit_recovers_known_constants_and_keeps_them_non_negative():
+    from toolchain.latency.compiled import _nonneg_lstsq
+
+    rng = np.random.default_rng(0)
+    X = np.column_stack([np.ones(12), rng.integers(1, 30, 12), rng.integers(1, 40, 12), rng.uniform(1, 500, 12), rng.integers(0, 20, 12)])
+    truth = np.array([12.0, 0.8, 1.5, 0.3, -0.7])
+    assert np.allclose(_nonneg_lstsq(X, X @ truth, free=[4]), truth)
+    y = X @ np.array([12.0, -0.5, 1.5, 0.3, -0.7])                 # a negative leaf cost is not physical: clamped to 0
+    sol = _nonneg_lstsq(X, y, free=[4])
+    assert sol[1] == 0.0 and (sol[:4] >= 0).all()
+
+
+def test_compiled_calibration_builds_times_and_fits_held_out_workloads():
+    """The real thing on two of the held-out workloads (a fixed-cost call, a matrix chain): AOTI
+    packages built into the cache once, timed, the constants fitted finite and non-negative, and a
+    second calibration reuses the package."""
+    from toolchain.latency.compiled import CONSTANTS, _workload_package, calibrate_compiled
+    from toolchain.latency.host import host_threads
+
+    names = ("call1", "small_chain")
+    with host_threads():
+        c = calibrate_compiled(rounds=2, names=names)
+    assert set(c["workloads"]) == set(names) and all(w["measured_us"] > 0 for w in c["workloads"].values())
+    assert all(np.isfinite(c[k]) for k in CONSTANTS) and all(c[k] >= 0 for k in CONSTANTS if k != "gemm_us")
+    pkg = _workload_package(names=names)
+    stamp = pkg.stat().st_mtime_ns
+    assert _workload_package(names=names) == pkg and pkg.stat().st_mtime_ns == stamp      # cached: not rebuilt

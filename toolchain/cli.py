@@ -258,7 +258,8 @@ def cmd_profile_calibrate(args) -> int:
     out = args.out or host_profile_path()          # the user's cache, never the installed package
     if out.is_dir():
         raise InputError(out, "is a directory (--out names the profile file to write, e.g. host.toml)")
-    m = calibrate_host()
+    m = calibrate_host(progress=None if args.quiet else (lambda name: print(
+        f"compiling the host model's held-out workloads (once per torch and CPU): {name}", file=sys.stderr, flush=True)))
     write_host_profile(out, m)
     _emit(args, dict(m, out=str(out)), f"measured this machine into {out}: FP32 {m['fp32_tflops'] * 1e3:.1f} GFLOPS, FP16 "
                                        f"{m['fp16_tflops'] * 1e3:.1f} GFLOPS, INT8 {m['int8_tops'] * 1e3:.1f} GOPS (at {'x'.join(map(str, m['shape']))}), "
@@ -804,8 +805,10 @@ def _add_validate(sub) -> None:
     ps.add_argument("--json", action="store_true", help="print JSON on stdout")
     ps.set_defaults(func=cmd_profile_show)
     pc = psub.add_parser("calibrate", help="measure this machine into the host profile",
-                         description="Measure matmul throughput per dtype (FP32, FP16, INT8), memory bandwidth and per-op "
-                                     "dispatch cost into the host profile: $XDG_CACHE_HOME/sddt/host.toml (default "
+                         description="Measure matmul throughput per dtype (FP32, FP16, INT8), memory bandwidth, per-op "
+                                     "dispatch cost and the compiled-path model's constants (fitted on held-out "
+                                     "AOTI-compiled workloads, built once per torch and CPU into ~/.cache/sddt) into the "
+                                     "host profile: $XDG_CACHE_HOME/sddt/host.toml (default "
                                      "~/.cache/sddt/host.toml; the profile named `host`), or --out FILE.")
     pc.add_argument("--out", type=Path, default=None,
                     help="the profile file to write (default $XDG_CACHE_HOME/sddt/host.toml, i.e. ~/.cache/sddt/host.toml)")

@@ -41,6 +41,15 @@ def compiled(fn):
     return torch.compile(fn, options=dict(INDUCTOR_OPTIONS))
 
 
+def host_isa() -> str:
+    """This CPU's vector ISA as Inductor picks it (compiled code is specific to it: a cache key)."""
+    try:
+        from torch._inductor.cpu_vec_isa import pick_vec_isa
+        return "_".join(str(pick_vec_isa()).split()) or "scalar"
+    except Exception:  # noqa: BLE001 - an unknown ISA is a key, not an error
+        return "unknown"
+
+
 def default_engine() -> str:
     """What `--engine auto` means here: $SDDT_ENGINE (eager | compile | aoti) when set, else auto
     (a deployable on the CPU: its compiled runtime). SDDT_ENGINE=eager also makes `sddt export` skip

@@ -59,10 +59,29 @@ def host_check(planner, model, batch, host, runs: int, default_precision: str) -
     with host_threads():
         replay = price_replay(trace, host)
     roof = price(trace, host)
-    return {"measured": meas, "predicted": replay, "predicted_roofline": roof,
+    return {"engine": planner.engine, "measured": meas, "predicted": replay, "predicted_roofline": roof,
             "relative_error": _errors(replay, meas["cpu_stages"], meas["cpu_total"]),
             "relative_error_wall": _errors(replay, meas["stages"], meas["total"]),
             "relative_error_roofline": _errors(roof, meas["cpu_stages"], meas["cpu_total"])}
+
+
+def host_check_compiled(planner_rt, model, schedule, pcfg, batch, host, runs: int) -> dict:
+    """The deployable on its compiled runtime (`planner_rt`, engine aoti), measured, against the
+    compiled-path host model (`toolchain.latency.compiled`) priced from an eager trace of the same
+    model whose stage calls are tagged as the runtime's program calls."""
+    from toolchain.latency.compiled import price_compiled
+    from toolchain.planning.planner import Planner
+
+    meas = measure_stages(planner_rt, batch, runs=runs)
+    twin = Planner(model, schedule, pcfg)
+    with host_threads(), torch.no_grad(), tracing([model], "fp32", keep_inputs=True) as (trace, stage):
+        twin.stages = trace.programs(twin.stages_eager)
+        twin.plan(batch, seed=0, stage=stage)
+    with host_threads():
+        pred = price_compiled(trace, host)
+    return {"engine": planner_rt.engine, "measured": meas, "predicted": pred, "predicted_roofline": None,
+            "relative_error": _errors(pred, meas["cpu_stages"], meas["cpu_total"]),
+            "relative_error_wall": _errors(pred, meas["stages"], meas["total"]), "relative_error_roofline": {}}
 
 
 def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
@@ -182,9 +201,13 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     batch = val.gather(idx[:1])
     deploy_rt, _ = load_artifact(artifact, int8_kernel="int", fp16="fp32")
     deploy_rt.state.count_calls = False
-    latency = {"scenes": 1, "candidates": K, "host_profile": host.path,
-               "host": {"deployable": host_check(Planner(deploy_rt, schedule, pcfg), deploy_rt, batch, host, runs, "fp32"),
-                        "teacher": host_check(Planner(teacher, schedule, pcfg), teacher, batch, host, max(3, runs // 4), "fp32")}}
+    eager_check = host_check(Planner(deploy_rt, schedule, pcfg), deploy_rt, batch, host, runs, "fp32")
+    # the deployable as it plans (its compiled runtime on the CPU; the compiled-path model), and eagerly
+    host_rows = ({"deployable": host_check_compiled(dplanner, deploy, schedule, pcfg, batch, host, runs),
+                  "deployable_eager": eager_check} if engine == "aoti" and "compiled" in host.values
+                 else {"deployable": eager_check})
+    host_rows["teacher"] = host_check(Planner(teacher, schedule, pcfg), teacher, batch, host, max(3, runs // 4), "fp32")
+    latency = {"scenes": 1, "candidates": K, "host_profile": host.path, "host": host_rows}
     if student_path is not None:
         student, _ = load_model(student_path, kinds=("sdd-student",))
         latency["host"]["student"] = host_check(Planner(student, schedule, pcfg), student, batch, host, runs, "fp32")
@@ -275,9 +298,10 @@ def report_markdown(r: dict) -> str:
                                                            for t in lat["targets"].values()) + " |")
     lines.append(f"| total | {TABLE_VI['total']} | " + " | ".join(f"{t['total_ms']:.2f} / {t['cuda_graphs_total_ms']:.2f}" for t in lat["targets"].values()) + " |")
     pc = lambda e: "" if e is None else f"{100 * e:+.1f} %"  # noqa: E731
-    lines += ["", "Host (one thread): measured CPU time p50 / p90 / p99 and wall p50, against the op-replay host model and the "
-              "roofline on the host profile; errors against the CPU-time p50:", "",
-              "| model | stage | CPU p50 | p90 | p99 | wall p50 | replay | error | roofline | error |",
+    lines += ["", "Host (one thread): measured CPU time p50 / p90 / p99 and wall p50, against the host model (op replay for "
+              "eager planners, the compiled-path model for a compiled runtime) and the roofline on the host profile; errors "
+              "against the CPU-time p50:", "",
+              "| model (engine) | stage | CPU p50 | p90 | p99 | wall p50 | host model | error | roofline | error |",
               "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, h in lat["host"].items():
         meas = h["measured"]
@@ -285,8 +309,9 @@ def report_markdown(r: dict) -> str:
             c = meas["cpu_total"] if s == "total" else meas["cpu_stages"][s]
             w = meas["total"] if s == "total" else meas["stages"][s]
             p = h["predicted"]["total_ms"] if s == "total" else h["predicted"]["stages"].get(s, {}).get("ms")
-            r = h["predicted_roofline"]["total_ms"] if s == "total" else h["predicted_roofline"]["stages"].get(s, {}).get("ms")
-            lines.append(f"| {name} | {s} | {c['p50']} | {c['p90']} | {c['p99']} | {w['p50']} | {p} | {pc(h['relative_error'].get(s))} "
+            roof = h.get("predicted_roofline")
+            r = "" if roof is None else roof["total_ms"] if s == "total" else roof["stages"].get(s, {}).get("ms")
+            lines.append(f"| {name} ({h.get('engine', 'eager')}) | {s} | {c['p50']} | {c['p90']} | {c['p99']} | {w['p50']} | {p} | {pc(h['relative_error'].get(s))} "
                          f"| {r} | {pc(h['relative_error_roofline'].get(s))} |")
         lines.append(f"| {name} | steal share during the runs | {meas.get('steal_share')} | | | | | | | |")
     return "\n".join(lines)

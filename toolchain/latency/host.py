@@ -126,12 +126,11 @@ def steal_share(before, after) -> float | None:
     return round((after[0] - before[0]) / (after[1] - before[1]), 4)
 
 
-def glue_workload(seed: int = 0):
-    """A held-out eager workload for the replay glue: (forward without gradients, forward +
-    backward). A 2-layer transformer (explicit q/k/v projections, LayerNorm, GELU MLP) over 12
-    tokens for 8 candidates, run 4 steps with a cost on its output and the cost's gradient."""
+def glue_workload_net(batch: int = 8, seed: int = 0):
+    """(net, x0): a 2-layer transformer (explicit q/k/v projections, LayerNorm, GELU MLP) over 12
+    tokens of 2-d points for `batch` candidates, and its input: held-out workloads' core."""
     g = torch.Generator().manual_seed(seed)
-    D, T, B = 32, 12, 8
+    D, T = 32, 12
 
     class Block(torch.nn.Module):
         def __init__(self):
@@ -141,6 +140,7 @@ def glue_workload(seed: int = 0):
             self.f1, self.f2 = torch.nn.Linear(D, 2 * D), torch.nn.Linear(2 * D, D)
 
         def forward(self, x):
+            B = x.shape[0]
             h = self.n1(x)
             q, k, v = (m(h).view(B, T, 2, D // 2).transpose(1, 2) for m in (self.q, self.k, self.v))
             a = torch.softmax(q @ k.transpose(-1, -2) / (D // 2) ** 0.5, -1) @ v
@@ -149,7 +149,14 @@ def glue_workload(seed: int = 0):
 
     torch.manual_seed(seed)
     net = torch.nn.Sequential(torch.nn.Linear(2, D), Block(), Block(), torch.nn.Linear(D, 2))
-    x0 = torch.randn(B, T, 2, generator=g)
+    return net, torch.randn(batch, T, 2, generator=g)
+
+
+def glue_workload(seed: int = 0):
+    """A held-out eager workload for the replay glue: (forward without gradients, forward +
+    backward). `glue_workload_net` run 4 steps with a cost on its output and the cost's gradient."""
+    net, x0 = glue_workload_net(8, seed)
+    g = torch.Generator().manual_seed(seed + 1)
     obst = torch.randn(5, 1, 2, generator=g)
 
     def run(x):
@@ -210,9 +217,19 @@ def _glue(view_us: float) -> tuple[float, float]:
     return float(np.median(r[:, 0])), float(np.median(r[:, 1]))
 
 
-def calibrate_host(quiet: bool = True) -> dict:
+def calibrate_host(quiet: bool = True, compiled: bool | None = None, progress=None) -> dict:
+    """This machine's host profile values; `compiled`: also the compiled-path model's constants
+    (`toolchain.latency.compiled`: its held-out workloads are AOTI-compiled once per torch and ISA,
+    cached); default: unless SDDT_ENGINE=eager (a host that never runs the compiled path)."""
+    if compiled is None:
+        from toolchain.compile_cache import default_engine
+        compiled = default_engine() != "eager"
     with host_threads():
-        return _calibrate()
+        m = _calibrate()
+        if compiled:
+            from toolchain.latency.compiled import calibrate_compiled
+            m["compiled"] = calibrate_compiled(progress)
+        return m
 
 
 def _calibrate() -> dict:
@@ -269,6 +286,14 @@ def host_profile_toml(m: dict) -> str:
              f'view_us = {{ value = {m["view_us"]:.3f}, source = "{src}: a view (transpose, select, unsqueeze, view, expand) called natively, median" }}',
              f'glue_us = {{ value = {m["glue_us"]:.3f}, source = "{src}: replay glue (signed), held-out eager workload without gradients: (measured - replayed ops) / ops, median of 15 interleaved rounds" }}',
              f'glue_autograd_us = {{ value = {m["glue_autograd_us"]:.3f}, source = "{src}: replay glue (signed), the same workload forward + backward: per autograd op" }}', ""]
+    if "compiled" in m:
+        c = m["compiled"]
+        fit = "; ".join(f"{n} {w['measured_us']:.1f}/{w['fitted_us']:.1f} us" for n, w in c["workloads"].items())
+        what = {"call_us": "us per program call", "leaf_us": "us per tensor in or out of a call", "kernel_us": "us per fused kernel",
+                "gemm_us": "us per matrix product, added to its replayed time (signed)",
+                "fusion": "a fused kernel's compute / the same ops' eager compute (replayed time less the replay floor)"}
+        lines += ["[compiled]"] + [f'{k} = {{ value = {c[k]:.5f}, source = "{src}: the compiled-path model, {what[k]}; least squares '
+                                   f'over held-out AOTI workloads (measured/fitted: {fit})" }}' for k in what] + [""]
     return "\n".join(lines)
 
 

@@ -30,6 +30,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 
 import torch
+import torch.utils._pytree as pytree
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from toolchain.latency.profiles import Profile
@@ -61,6 +62,8 @@ class Op:
     float_fraction: float = 1.0   # share of the bytes that are floating point (rescaled by precision)
     autograd: bool = False        # recorded by autograd (grad mode on) or replayed in a backward pass
     sig: int = -1                 # index of its signature in `Trace.samples` (when the trace keeps inputs)
+    program: str = ""             # the compiled program call it runs inside ("step#3"), "" outside any
+    elements: float = 0.0         # the larger of its outputs' and its largest input's element counts
 
 
 def _tensors(x):
@@ -157,7 +160,9 @@ class _Tracer(TorchDispatchMode):
         frac = (sum(t.numel() * t.element_size() for t in fl) / max(1.0, b_in + b_out))
         stage, layer, prec = self.scope.current(kind, func)
         grad = torch.is_grad_enabled() or torch._C._current_graph_task_id() != -1
-        self.ops.append(Op(func._overloadpacket.__name__, kind, flops, b_in, b_out, prec, stage, layer, frac, grad, sig))
+        elems = 0.0 if view else float(max(sum(o.numel() for o in outs), max((t.numel() for t in ins), default=0)))
+        self.ops.append(Op(func._overloadpacket.__name__, kind, flops, b_in, b_out, prec, stage, layer, frac, grad, sig,
+                           self.scope.program, elems))
         return out
 
 
@@ -167,6 +172,9 @@ class _Scope:
     def __init__(self, default_precision: str, precision_map: dict | None):
         self.modules: list[tuple[str, torch.nn.Module]] = []
         self.stage = "all"
+        self.program = ""
+        self.calls: dict[str, int] = {}
+        self.leaves: dict[str, int] = {}       # per program call: its input and output tensors
         self.default = default_precision
         self.map = precision_map or {}
 
@@ -194,6 +202,27 @@ class _Scope:
 class Trace:
     ops: list[Op] = field(default_factory=list)
     samples: list = field(default_factory=list)    # with keep_inputs: per op signature, copies of its inputs
+    scope: object = None
+
+    def programs(self, fns: dict) -> dict:
+        """`fns` (name -> callable) wrapped so the ops each call runs are tagged with the call
+        ("step#0", "step#1", ...): what a compiled runtime runs as one program call
+        (`toolchain.latency.compiled`). Ops outside every call stay untagged (eager glue)."""
+        scope = self.scope
+
+        def wrap(name, fn):
+            def call(*a, **k):
+                n = scope.calls.get(name, 0)
+                scope.calls[name] = n + 1
+                prev, scope.program = scope.program, f"{name}#{n}"
+                try:
+                    out = fn(*a, **k)
+                finally:
+                    scope.program = prev
+                scope.leaves[f"{name}#{n}"] = sum(torch.is_tensor(v) for v in pytree.tree_leaves((a, k, out)))
+                return out
+            return call
+        return {k: wrap(k, f) for k, f in fns.items()}
 
     def stages(self) -> list[str]:
         seen = []
@@ -230,7 +259,7 @@ def tracing(modules: list[torch.nn.Module], default_precision: str = "fp32", pre
             scope.stage = prev
 
     tracer = _Tracer(scope, keep_inputs)
-    trace = Trace(tracer.ops, tracer.samples)
+    trace = Trace(tracer.ops, tracer.samples, scope)
     try:
         with tracer:
             yield trace, stage

@@ -49,7 +49,8 @@ REQUIRED = {"compute": ("int8_tops_dense", "fp16_tflops_dense", "fp32_tflops", "
             "cpu": ("cores", "clock_ghz", "gflops_per_core", "op_dispatch_us")}
 
 
-SIGNED = {"glue_us", "glue_autograd_us"}     # the replay model's residual corrections may be negative
+OPTIONAL = {"compiled": ("call_us", "leaf_us", "kernel_us", "gemm_us", "fusion")}   # the host's compiled-path model
+SIGNED = {"glue_us", "glue_autograd_us", "gemm_us"}     # the host models' residual corrections may be negative
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,8 @@ def load_profile(name_or_path: str | Path) -> Profile:
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise InputError(path, f"cannot read the profile ({e})") from None
     values, sources = {}, {}
-    for section, keys in REQUIRED.items():
+    sections = dict(REQUIRED, **{k: v for k, v in OPTIONAL.items() if k in doc})
+    for section, keys in sections.items():
         sec = doc.get(section)
         if not isinstance(sec, dict):
             raise InputError(path, f"profile lacks the [{section}] table")
@@ -128,7 +130,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
             raise InputError(path, f"profile lacks the string field {key!r}")
     if doc["device"] not in ("gpu", "cpu"):
         raise InputError(path, "device must be gpu or cpu")
-    extra = set(doc) - {"name", "target", "power_mode", "device"} - set(REQUIRED)
+    extra = set(doc) - {"name", "target", "power_mode", "device"} - set(sections)
     if extra:
         raise InputError(path, f"unknown profile fields {sorted(extra)}")
     return Profile(doc["name"], doc["target"], doc["power_mode"], doc["device"], values, sources, str(path))

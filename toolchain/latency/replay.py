@@ -33,15 +33,15 @@ from toolchain.latency.model import Trace, op_time
 from toolchain.latency.profiles import Profile
 
 
-def _median_call(fn, budget_s: float, max_reps: int) -> float:
+def _median_call(fn, budget_s: float, max_reps: int, clock=time.perf_counter) -> float:
     fn()
     fn()                                   # warm-up: allocator, caches
     ts = []
     spent = 0.0
     while len(ts) < max_reps and (len(ts) < 5 or spent < budget_s):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        dt = time.perf_counter() - t0
+        dt = clock() - t0
         ts.append(dt)
         spent += dt
     return float(np.median(ts))
@@ -63,31 +63,33 @@ def measure_ops(trace: Trace, budget_s: float = 0.02, max_reps: int = 25) -> lis
     return out
 
 
+def eager_op_time(op, table: list[float | None], profile: Profile) -> tuple[float, bool, float]:
+    """(seconds, replayed?, glue seconds) of one eagerly dispatched op: its replayed time plus the
+    calibrated glue; a view at `view_us`; an op that could not be replayed at its roofline price."""
+    cpu = profile.values["cpu"]
+    if op.kind == "view" and "view_us" in cpu:
+        return cpu["view_us"] * 1e-6, True, 0.0   # no kernel: a replayed view would measure only the replay's own call
+    t = table[op.sig] if 0 <= op.sig < len(table) else None
+    if t is None:
+        return op_time(op, profile, "cpu"), False, 0.0
+    g = (cpu.get("glue_autograd_us", cpu.get("glue_us", 0.0)) if op.autograd else cpu.get("glue_us", 0.0)) * 1e-6
+    return max(0.0, t + g), True, g
+
+
 def price_replay(trace: Trace, profile: Profile, table: list[float | None] | None = None) -> dict:
     """Per-stage predicted seconds from replayed op times plus the calibrated glue; the same shape
     of result as `model.price`."""
     if profile.device != "cpu":
         raise ValueError("replay pricing measures the machine it runs on: use the host profile")
     table = measure_ops(trace) if table is None else table
-    cpu = profile.values["cpu"]
-    glue, glue_ag = cpu.get("glue_us", 0.0) * 1e-6, cpu.get("glue_autograd_us", cpu.get("glue_us", 0.0)) * 1e-6
     out = defaultdict(lambda: {"s": 0.0, "ops": 0, "replayed": 0, "gemm_s": 0.0, "glue_s": 0.0})
-    view_s = cpu.get("view_us", 0.0) * 1e-6
     for op in trace.ops:
-        t = table[op.sig] if 0 <= op.sig < len(table) else None
+        t, replayed, glue = eager_op_time(op, table, profile)
         st = out[op.stage]
-        if op.kind == "view" and "view_us" in cpu:
-            t = view_s                     # no kernel: a replayed view would measure only the replay's own call
-            st["replayed"] += 1
-        elif t is None:
-            t = op_time(op, profile, "cpu")
-        else:
-            st["replayed"] += 1
-            g = glue_ag if op.autograd else glue
-            st["glue_s"] += g
-            t = max(0.0, t + g)
         st["s"] += t
         st["ops"] += 1
+        st["replayed"] += int(replayed)
+        st["glue_s"] += glue
         if op.kind == "gemm":
             st["gemm_s"] += t
     stages = {k: {"ms": round(v["s"] * 1e3, 4), "ops": v["ops"], "replayed": v["replayed"], "gemm_ms": round(v["gemm_s"] * 1e3, 4),

@@ -109,6 +109,9 @@ class ValidateStage:
     # profile calibrate`); "" = this machine calibrated once into RUNDIR/host/host.toml. Its content
     # hash is part of the stage's key either way.
     host_profile: str = ""
+    # calibrate the compiled-path host model too (when the calibration is this machine's): its
+    # held-out workloads cost an ~80 s AOTI build once per torch and CPU (cached in ~/.cache/sddt)
+    host_compiled: bool = True
 
     RUNTIME = ()
 

@@ -337,7 +337,7 @@ class ValidateStage(Stage):
             return Path(load_host_profile(self.cfg.host_profile).path)
         p = self.run.root / "host" / "host.toml"
         if not p.is_file():
-            write_host_profile(p, calibrate_host())
+            write_host_profile(p, calibrate_host(compiled=None if self.cfg.host_compiled else False))
         return Path(load_host_profile(p).path)
 
     def resolved(self):

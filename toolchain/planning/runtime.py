@@ -94,34 +94,52 @@ def _host_batch(batch: dict, keys) -> dict:
     return {k: batch[k] for k in keys}
 
 
-def build_runtime(planner, batch: dict[str, torch.Tensor], path: str | Path, progress=None) -> dict:
-    """Export and AOTI-compile the planner's four stages into one package at `path`. `batch`: an
-    example of B_EXAMPLE scenes with exactly the keys the compiled planner will take."""
+def compile_program(fn, args, B: int, K: int = 1):
+    """torch.export `fn(*args)` (args: a pytree of tensors and None) with flat tensor inputs, the
+    leading dimension dynamic where it is B (scenes) or K*B (candidate rows), and AOTI-compile it
+    for packaging. Returns the files `package_aoti` takes."""
     from torch._inductor import aot_compile
     from torch._inductor import config as inductor_config
 
     from toolchain.compile_cache import INDUCTOR_OPTIONS, cache_dir
 
     cache_dir()
+    leaves, spec = _tensor_leaves(args)
+    # contiguous: a compiled model assumes the strides it was traced with and does not check them,
+    # and the runtime passes every argument contiguous (the keys / values of prepare are transposed views)
+    tensors = tuple(v.contiguous() for v in leaves if torch.is_tensor(v))
+    prog = StageProgram(fn, spec, leaves)
+    dim = torch.export.Dim("B", min=1, max=MAX_SCENES)
+    with warnings.catch_warnings(), inductor_config.patch(INDUCTOR_OPTIONS):
+        warnings.simplefilter("ignore", FutureWarning)    # torch-internal deprecation noise of the pytree API
+        ep = torch.export.export(prog, tensors, dynamic_shapes=(_dynamic_shapes(tensors, B, K, dim),))
+        return aot_compile(ep.module(), tensors, options={"aot_inductor.package": True, **INDUCTOR_OPTIONS})
+
+
+def flat_call(run, in_spec, out_spec, name: str):
+    """A loaded program's `run(list)` as a function of the pytree it was built for (what every
+    compiled call pays on the Python side: flatten, contiguous inputs, unflatten)."""
+    def call(*args):
+        leaves, spec = pytree.tree_flatten(args)
+        if spec != in_spec:
+            raise ValueError(f"compiled program {name!r}: arguments of another structure than it was built for")
+        return pytree.tree_unflatten(run([v.contiguous() for v in leaves if v is not None]), out_spec)
+    return call
+
+
+def build_runtime(planner, batch: dict[str, torch.Tensor], path: str | Path, progress=None) -> dict:
+    """Export and AOTI-compile the planner's four stages into one package at `path`. `batch`: an
+    example of B_EXAMPLE scenes with exactly the keys the compiled planner will take."""
     from torch._inductor.package import package_aoti
 
     K = planner.cfg.num_candidates
     ex = stage_examples(planner, batch)
-    B = torch.export.Dim("B", min=1, max=MAX_SCENES)
     files, timings = {}, {}
     for name in STAGE_NAMES:
         if progress:
             progress(name)
         t0 = time.perf_counter()
-        leaves, spec = _tensor_leaves(ex[name])
-        # contiguous: a compiled model assumes the strides it was traced with and does not check them,
-        # and the runtime passes every argument contiguous (the keys / values of prepare are transposed views)
-        tensors = tuple(v.contiguous() for v in leaves if torch.is_tensor(v))
-        prog = StageProgram(planner.stages_eager[name], spec, leaves)
-        with warnings.catch_warnings(), inductor_config.patch(INDUCTOR_OPTIONS):
-            warnings.simplefilter("ignore", FutureWarning)    # torch-internal deprecation noise of the pytree API
-            ep = torch.export.export(prog, tensors, dynamic_shapes=(_dynamic_shapes(tensors, B_EXAMPLE, K, B),))
-            files[name] = aot_compile(ep.module(), tensors, options={"aot_inductor.package": True, **INDUCTOR_OPTIONS})
+        files[name] = compile_program(planner.stages_eager[name], ex[name], B_EXAMPLE, K)
         timings[name] = round(time.perf_counter() - t0, 1)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     package_aoti(str(path), files)
@@ -146,17 +164,11 @@ class AotiRuntime:
                 self.out_specs[name] = pytree.tree_flatten(planner.stages_eager[name](*ex[name]))[1]
 
     def _callable(self, name):
-        run, in_spec, out_spec = self.models[name].run, self.in_specs[name], self.out_specs[name]
+        call = flat_call(self.models[name].run, self.in_specs[name], self.out_specs[name], name)
+        if name != "input":
+            return call
         keys = self.keys
-
-        def call(*args):
-            if name == "input":
-                args = (_host_batch(args[0], keys), args[1])
-            leaves, spec = pytree.tree_flatten(args)
-            if spec != in_spec:
-                raise ValueError(f"compiled planner stage {name!r}: arguments of another structure than it was built for")
-            return pytree.tree_unflatten(run([v.contiguous() for v in leaves if v is not None]), out_spec)
-        return call
+        return lambda batch, style: call(_host_batch(batch, keys), style)
 
     def stages(self, planner) -> dict:
         return {name: self._callable(name) for name in STAGE_NAMES}
