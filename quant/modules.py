@@ -37,6 +37,10 @@ FP16_MODES = ("emulate", "fp32", "native")
 EXACT_K = 1024   # inputs per output up to which float32 holds the integer product exactly
 
 
+def _int_counts() -> defaultdict:
+    return defaultdict(int)       # module-level (not a lambda): the state pickles to a build worker
+
+
 class ExecState:
     """Mutable run-time state shared by the deployable's layers (not part of the weights)."""
 
@@ -46,7 +50,7 @@ class ExecState:
                                                     # -1 outside the denoising loop
         self.observers: dict | None = None          # name -> ActivationObserver while calibrating
         self.observe_smooth: dict = {}              # name -> SmoothQuant factors the observed input is divided by
-        self.calls: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self.calls: dict[str, dict[str, int]] = defaultdict(_int_counts)
         self.count_calls = True
 
     def set_modes(self, int8_kernel: str, fp16: str) -> None:

@@ -52,6 +52,10 @@ def layer_kind(name: str) -> str:
     return "other"
 
 
+def _policy_from(entries: dict, kinds: dict) -> "PrecisionPolicy":
+    return PrecisionPolicy(MappingProxyType(entries), MappingProxyType(kinds))
+
+
 @dataclass(frozen=True)
 class PrecisionPolicy:
     entries: MappingProxyType          # name -> precision (read-only)
@@ -65,6 +69,9 @@ class PrecisionPolicy:
                 raise ValueError(f"{name}: {self.kinds[name]} entries are fp16 or fp32, not int8")
         if set(self.entries) != set(self.kinds):
             raise ValueError("policy entries and kinds disagree")
+
+    def __reduce__(self):             # read-only mappings do not pickle (the runtime build's workers take the model)
+        return (_policy_from, (dict(self.entries), dict(self.kinds)))
 
     def __getitem__(self, name: str) -> str:
         return self.entries[name]

@@ -14,6 +14,7 @@ cached by the artifact's digest (quant/artifact.py `cpu_runtime`), never part of
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 from pathlib import Path
@@ -127,23 +128,62 @@ def flat_call(run, in_spec, out_spec, name: str):
     return call
 
 
-def build_runtime(planner, batch: dict[str, torch.Tensor], path: str | Path, progress=None) -> dict:
+BUILD_ORDER = ("selection", "encoder", "step", "input")     # longest compile first (measured: 46, 31, 28, 17 s)
+
+
+def _compile_stage(planner, args, name: str, B: int, K: int):
+    """One stage's compile in a build worker: (name, files, seconds)."""
+    t0 = time.perf_counter()
+    files = compile_program(planner.stages_eager[name], args, B, K)
+    return name, files, round(time.perf_counter() - t0, 1)
+
+
+def build_workers() -> int:
+    """Processes a runtime build compiles its stages in: $SDDT_BUILD_WORKERS, else this machine's
+    cores (at most the four stages). Each compile is one Python lowering and one gcc run, single
+    threaded: on two cores two workers build in about 60 % of the serial time."""
+    n = os.environ.get("SDDT_BUILD_WORKERS")
+    if n:
+        try:
+            return max(1, int(n))
+        except ValueError:
+            from toolchain.errors import InputError
+            raise InputError(None, f"SDDT_BUILD_WORKERS must be a whole number, got {n!r}") from None
+    return max(1, min(len(STAGE_NAMES), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def build_runtime(planner, batch: dict[str, torch.Tensor], path: str | Path, progress=None, workers: int | None = None) -> dict:
     """Export and AOTI-compile the planner's four stages into one package at `path`. `batch`: an
-    example of B_EXAMPLE scenes with exactly the keys the compiled planner will take."""
+    example of B_EXAMPLE scenes with exactly the keys the compiled planner will take. The stages
+    compile in `workers` processes (spawned: each gets a pickled copy of the planner and the
+    examples; build_workers() by default); the package is the same either way."""
     from torch._inductor.package import package_aoti
 
+    from toolchain.compile_cache import cache_dir
+
+    cache_dir()                       # the workers inherit the Inductor cache location
     K = planner.cfg.num_candidates
     ex = stage_examples(planner, batch)
+    workers = build_workers() if workers is None else workers
     files, timings = {}, {}
-    for name in STAGE_NAMES:
-        if progress:
-            progress(name)
-        t0 = time.perf_counter()
-        files[name] = compile_program(planner.stages_eager[name], ex[name], B_EXAMPLE, K)
-        timings[name] = round(time.perf_counter() - t0, 1)
+    if workers <= 1:
+        for name in BUILD_ORDER:
+            if progress:
+                progress(name)
+            _, files[name], timings[name] = _compile_stage(planner, ex[name], name, B_EXAMPLE, K)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(STAGE_NAMES)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_compile_stage, planner, ex[name], name, B_EXAMPLE, K) for name in BUILD_ORDER]
+            for f in as_completed(futures):
+                name, files[name], timings[name] = f.result()
+                if progress:
+                    progress(f"{name} done ({timings[name]} s)")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    package_aoti(str(path), files)
-    return {"compile_s": timings}
+    package_aoti(str(path), {name: files[name] for name in STAGE_NAMES})
+    return {"compile_s": {name: timings[name] for name in STAGE_NAMES}, "workers": workers}
 
 
 class AotiRuntime:
