@@ -149,3 +149,17 @@ def test_the_compiled_host_model_prices_the_runtimes_stage_calls(models, dataset
     assert [st[s]["calls"] for s in ("input", "encoder", "denoise", "selection")] == [1, 1, 15, 1]
     assert st["denoise"]["gemms"] > 0 and st["denoise"]["eager_ops"] > 0      # the per-step Python glue runs eagerly
     assert set(h["relative_error"]) == {"input", "encoder", "denoise", "selection", "total"}
+
+
+def test_the_inductor_cache_is_sddts_not_torchs_tmp_default(monkeypatch, tmp_path):
+    """Inductor writes its /tmp default into TORCHINDUCTOR_CACHE_DIR the first time it looks; that
+    is not a user's choice (every compile went to /tmp before this was checked). A user's own wins."""
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    from toolchain.compile_cache import cache_dir
+
+    monkeypatch.setenv("SDDT_CACHE", str(tmp_path / "sddt"))
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
+    assert cache_dir() == tmp_path / "sddt" / "inductor"
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
+    assert cache_dir() == tmp_path / "mine" and (tmp_path / "mine").is_dir()

@@ -19,9 +19,18 @@ def sddt_cache() -> Path:
     return Path(os.environ.get("SDDT_CACHE") or Path.home() / ".cache" / "sddt")
 
 
+def _torch_default_dir() -> str:
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    return os.path.abspath(default_cache_dir())
+
+
 def cache_dir() -> Path:
+    """Inductor's cache directory: a TORCHINDUCTOR_CACHE_DIR the user set, else $SDDT_CACHE/inductor.
+    Inductor writes its own /tmp default into the environment the first time it looks (loading a
+    package does): that value is not the user's, and is replaced (it was, before this check: every
+    compile went to /tmp/torchinductor_<user>)."""
     d = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
-    if not d:
+    if not d or os.path.abspath(d) == _torch_default_dir():
         d = str(sddt_cache() / "inductor")
         os.environ["TORCHINDUCTOR_CACHE_DIR"] = d
     Path(d).mkdir(parents=True, exist_ok=True)
