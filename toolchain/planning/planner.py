@@ -170,18 +170,21 @@ class Planner:
             stochastic = bool((table[:, COEFS.index("c_noise")] != 0).any())   # DDIM eta = 0: no noise drawn
             g = torch.Generator(device="cpu").manual_seed(int(seed))
             x = torch.randn(B * K, F, 2, generator=g).to(device)
-            log, trace = [], []
-            for i, t in enumerate(sampler.timesteps):
+            steps = list(sampler.timesteps)
+            index = torch.arange(len(steps), device=device)              # per-step constants built once per call
+            ts = torch.tensor(steps, device=device).view(-1, 1)
+            logs, trace = [], []
+            for i in range(len(steps)):
                 noise = torch.randn(x.shape, generator=g).to(device) if stochastic else None
-                x, x0, lg = f["step"](x, noise, table[i], torch.tensor(i, device=device),
-                                      torch.tensor([t], device=device), prep, ctx_k)
-                entry = {"t": t, "lambda": lam(t, self.schedule.T)}
-                if lg.shape[-1]:
-                    means = lg.view(B, K, -1).mean(1)
-                    entry.update({k: means[:, j] for j, k in enumerate(LOG_KEYS)})
-                log.append(entry)
+                x, x0, lg = f["step"](x, noise, table[i], index[i], ts[i], prep, ctx_k)
+                logs.append(lg)
                 if record_trace:
                     trace.append(self.model.normalizer.traj_from_model(x0).view(B, K, F, 2).clone())
+            # the guidance log: per step and scene, the mean over its K candidates (one reduction per call)
+            means = torch.stack(logs).view(len(steps), B, K, -1).mean(2) if logs[0].shape[-1] else None
+            log = [dict({"t": t, "lambda": lam(t, self.schedule.T)},
+                        **({} if means is None else {k: means[i, :, j] for j, k in enumerate(LOG_KEYS)}))
+                   for i, t in enumerate(steps)]
         with stage("selection"):
             raw, traj, valid, sel = f["selection"](x, ctx_k, ctx)
             out = PlanOutput(plan=sel["plan"], candidates=traj.view(B, K, F, 3), valid=valid.view(B, K), choice=sel["choice"],

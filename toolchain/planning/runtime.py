@@ -117,14 +117,34 @@ def compile_program(fn, args, B: int, K: int = 1):
         return aot_compile(ep.module(), tensors, options={"aot_inductor.package": True, **INDUCTOR_OPTIONS})
 
 
-def flat_call(run, in_spec, out_spec, name: str):
+def flat_call(run, in_spec, out_spec, name: str, constant_from: int | None = None):
     """A loaded program's `run(list)` as a function of the pytree it was built for (what every
-    compiled call pays on the Python side: flatten, contiguous inputs, unflatten)."""
+    compiled call pays on the Python side: flatten, contiguous inputs, unflatten). Arguments from
+    position `constant_from` on (the step's prepared conditioning and scene context, the same
+    objects over one planning call's steps) are flattened once while they are the previous call's
+    objects (held, so their ids cannot be reused)."""
+    memo: dict = {}
+
+    def refuse():
+        raise ValueError(f"compiled program {name!r}: arguments of another structure than it was built for")
+
     def call(*args):
-        leaves, spec = pytree.tree_flatten(args)
-        if spec != in_spec:
-            raise ValueError(f"compiled program {name!r}: arguments of another structure than it was built for")
-        return pytree.tree_unflatten(run([v.contiguous() for v in leaves if v is not None]), out_spec)
+        if constant_from is None:
+            leaves, spec = pytree.tree_flatten(args)
+            if spec != in_spec:
+                refuse()
+            return pytree.tree_unflatten(run([v.contiguous() for v in leaves if v is not None]), out_spec)
+        head, tail = args[:constant_from], args[constant_from:]
+        hleaves, hspec = pytree.tree_flatten(head)
+        held = memo.get("tail")
+        if held is None or len(held) != len(tail) or any(a is not b for a, b in zip(tail, held)):
+            if pytree.tree_flatten(args)[1] != in_spec:
+                refuse()
+            tleaves = pytree.tree_leaves(tail)
+            memo.update(tail=tail, leaves=[v.contiguous() for v in tleaves if v is not None], hspec=hspec)
+        elif hspec != memo["hspec"]:
+            refuse()
+        return pytree.tree_unflatten(run([v.contiguous() for v in hleaves if v is not None] + memo["leaves"]), out_spec)
     return call
 
 
@@ -204,7 +224,8 @@ class AotiRuntime:
                 self.out_specs[name] = pytree.tree_flatten(planner.stages_eager[name](*ex[name]))[1]
 
     def _callable(self, name):
-        call = flat_call(self.models[name].run, self.in_specs[name], self.out_specs[name], name)
+        call = flat_call(self.models[name].run, self.in_specs[name], self.out_specs[name], name,
+                         constant_from=5 if name == "step" else None)     # step: (x, noise, coef, i, t | prep, ctx_k)
         if name != "input":
             return call
         keys = self.keys
