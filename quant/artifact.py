@@ -560,12 +560,13 @@ RUNTIME_FILE, RUNTIME_RECORD = "runtime.pt2", "runtime.json"
 
 def runtime_key(manifest: dict, model: DeployModel) -> str:
     """What the compiled runtime depends on: the artifact (its digest), the run-time modes of its
-    layers, the torch that compiled it and this CPU's vector ISA."""
-    from toolchain.compile_cache import host_isa
+    layers, the source it is traced from (code_digest), the torch that compiled it and this CPU's
+    vector ISA."""
+    from toolchain.compile_cache import code_digest, host_isa
 
     st = model.state
-    return (f"{manifest['manifest_sha256'][:24]}-{st.int8_kernel}-{st.fp16}-torch{torch.__version__.replace('+', '_')}"
-            f"-{host_isa()}")
+    return (f"{manifest['manifest_sha256'][:24]}-{st.int8_kernel}-{st.fp16}-code{code_digest()}"
+            f"-torch{torch.__version__.replace('+', '_')}-{host_isa()}")
 
 
 def cpu_runtime(manifest: dict, model: DeployModel, planner, build: bool = True, progress=None):

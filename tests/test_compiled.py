@@ -114,7 +114,10 @@ def test_the_cached_runtime_is_reused_and_verified(models, aoti):
     artifact is one clear error naming the file."""
     _, deploy, _ = models
     eager, _, rec = aoti
+    from toolchain.compile_cache import code_digest
+
     d = sddt_cache() / "runtime" / runtime_key(MANIFEST, deploy)
+    assert f"-code{code_digest()}-" in d.name          # a package traced from other source is never loaded
     assert rec["sha256"] and (d / "runtime.pt2").stat().st_size == rec["bytes"]
     mtime = (d / "runtime.pt2").stat().st_mtime_ns
     _, rec2 = cpu_runtime(MANIFEST, deploy, eager, build=False)

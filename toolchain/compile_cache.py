@@ -50,6 +50,24 @@ def compiled(fn):
     return torch.compile(fn, options=dict(INDUCTOR_OPTIONS))
 
 
+CODE_PACKAGES = ("teacher", "quant", "toolchain/planning", "toolchain/diffusion")
+
+
+def code_digest() -> str:
+    """SHA-256 (12 hex) of the source the compiled planning stages are traced from (the network,
+    the deployable's layers, the planner, the samplers): a key of every compiled build, so a
+    package traced from other code is never loaded for this code."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for pkg in CODE_PACKAGES:
+        for f in sorted((root / pkg).glob("*.py")):
+            h.update(f"{pkg}/{f.name}\0".encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def host_isa() -> str:
     """This CPU's vector ISA as Inductor picks it (compiled code is specific to it: a cache key)."""
     try:

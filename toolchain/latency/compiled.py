@@ -48,7 +48,6 @@ from toolchain.latency.replay import _median_call, eager_op_time, measure_ops
 
 CONSTANTS = ("call_us", "leaf_us", "kernel_us", "gemm_us", "fusion")
 GEMM_NAMES = set(GEMMS.values())
-WORKLOAD_VERSION = 2
 ROWS = 3                # the leading (dynamic) dimension of every workload's example
 
 
@@ -185,12 +184,20 @@ def _workloads(names: tuple[str, ...] | None = None) -> dict:
     return wl if names is None else {n: wl[n] for n in names}
 
 
+def _workloads_digest() -> str:
+    """The workloads' source (this file and the host module's transformer): their package's key."""
+    import hashlib
+
+    from toolchain.latency import host
+    return hashlib.sha256(Path(__file__).read_bytes() + Path(host.__file__).read_bytes()).hexdigest()[:12]
+
+
 def _workload_package(progress=None, names: tuple[str, ...] | None = None) -> Path:
     from toolchain.compile_cache import host_isa, sddt_cache
     from toolchain.planning.runtime import compile_program
 
     subset = "" if names is None else "-" + "-".join(names)
-    d = sddt_cache() / "host-model" / f"v{WORKLOAD_VERSION}-torch{torch.__version__.replace('+', '_')}-{host_isa()}{subset}"
+    d = sddt_cache() / "host-model" / f"{_workloads_digest()}-torch{torch.__version__.replace('+', '_')}-{host_isa()}{subset}"
     f = d / "workloads.pt2"
     if (d / "done.json").is_file() and f.is_file():
         return f
