@@ -1,0 +1,73 @@
+"""Paired, stratified bootstrap statistics (toolchain.evaluation.stats): oracles and properties."""
+
+import numpy as np
+import pytest
+
+from toolchain.evaluation.stats import bootstrap_means, paired_delta, resolve, summary
+
+
+def test_the_interval_covers_a_known_mean_at_its_nominal_rate():
+    """An oracle by simulation: over 200 samples of n = 60 from N(1, 1), the 95 % interval
+    contains the true mean about 95 % of the time (binomial: 185-199 of 200)."""
+    rng = np.random.default_rng(0)
+    hits = sum(1 for k in range(200)
+               if (s := summary(rng.normal(1.0, 1.0, 60), n_boot=1000, seed=k))["ci_low"] <= 1.0 <= s["ci_high"])
+    assert 180 <= hits <= 200
+
+
+def test_half_width_matches_the_normal_theory_and_shrinks_as_one_over_root_n():
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.0, 2.0, 400)
+    s = summary(x)
+    assert s["half_width"] == pytest.approx(1.96 * x.std(ddof=1) / np.sqrt(400), rel=0.12)
+    s4 = summary(np.tile(x, 4))            # four times the scenarios, the same spread: half the width
+    assert s4["half_width"] == pytest.approx(s["half_width"] / 2, rel=0.12)
+
+
+def test_pairing_cancels_scenario_difficulty():
+    """Two planners whose scores share a large per-scenario difficulty: the paired delta's interval
+    is far narrower than the difference of the two separate intervals would suggest."""
+    rng = np.random.default_rng(2)
+    difficulty = rng.uniform(0, 100, 300)
+    a = difficulty + rng.normal(0, 1, 300)
+    b = difficulty + 0.5 + rng.normal(0, 1, 300)
+    d = paired_delta(a, b)
+    assert d["n"] == 300 and d["ci_low"] > 0 and d["half_width"] < 0.3
+    assert summary(a)["half_width"] > 10 * d["half_width"]
+
+
+def test_stratified_resampling_keeps_each_strata_size():
+    """With two strata of constant values, every replicate's mean is exactly the stratum-weighted
+    mean (nothing to resample within a stratum); unstratified resampling varies."""
+    v = np.r_[np.zeros(30), np.ones(10)]
+    strata = ["free_road"] * 30 + ["queue"] * 10
+    assert np.all(bootstrap_means(v, strata, n_boot=200) == 0.25)
+    assert bootstrap_means(v, None, n_boot=200).std() > 0.01
+
+
+def test_reproducible_and_seeded():
+    x = np.random.default_rng(3).normal(size=50)
+    assert summary(x) == summary(x)
+    assert summary(x, seed=1)["ci_low"] != summary(x, seed=2)["ci_low"]
+
+
+def test_resolve_by_the_interval():
+    s = {"mean": -0.2, "ci_low": -0.4, "ci_high": 0.0, "half_width": 0.2, "n": 100}
+    assert resolve(s, min=-0.5)["verdict"] == "pass"
+    assert resolve(s, min=0.1)["verdict"] == "fail"
+    r = resolve(s, min=-0.3)                  # straddles: inconclusive (fails a release), how many would resolve
+    assert r["verdict"] == "inconclusive" and r["scenarios_to_resolve"] == 400
+    assert resolve(s, max=0.05)["verdict"] == "pass" and resolve(s, max=-0.5)["verdict"] == "fail"
+    assert resolve(summary([1.0]), min=0.0)["verdict"] == "inconclusive"     # no interval from one scenario
+    with pytest.raises(ValueError):
+        resolve(s, min=0.0, max=1.0)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError):
+        summary([1.0, float("nan")])
+    with pytest.raises(ValueError):
+        paired_delta([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError):
+        summary([1.0, 2.0], strata=["a"])
+    assert summary([])["n"] == 0 and summary([])["mean"] is None

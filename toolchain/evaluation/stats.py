@@ -1,0 +1,95 @@
+"""Paired statistics for planner comparisons: a stratified bootstrap of per-scenario scores.
+
+Two planners are compared on the same scenarios with the same noise (common random numbers), so
+what varies between them is read from the per-scenario differences d_i = b_i - a_i, not from the
+two means' separate spreads: scenario difficulty cancels. Each scenario belongs to a stratum (its
+kind and style); a bootstrap replicate resamples scenarios with replacement *within* each stratum
+(the bank's composition is fixed by design, not sampled), and the statistic is the mean over all
+scenarios, i.e. the strata weighted by their sizes. The interval is the percentile interval of
+`n_boot` replicates drawn from a fixed seed, so a report is reproducible bit for bit.
+
+Every metric and delta is reported as {mean, ci_low, ci_high, half_width, n}; a bound is then
+resolved by the interval (`resolve`): pass when the whole interval is on the allowed side, fail
+when the whole interval is outside, inconclusive when it straddles the bound, with an estimate of
+the scenarios that would resolve it (the half-width shrinks as 1 / sqrt(n)).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+
+N_BOOT = 2000
+SEED = 20261216
+LEVEL = 0.95
+
+
+def _groups(n: int, strata) -> list[np.ndarray]:
+    if strata is None:
+        return [np.arange(n)]
+    if len(strata) != n:
+        raise ValueError(f"{len(strata)} strata labels for {n} values")
+    by = defaultdict(list)
+    for i, s in enumerate(strata):
+        by[s].append(i)
+    return [np.asarray(by[k]) for k in sorted(by, key=str)]
+
+
+def bootstrap_means(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED) -> np.ndarray:
+    """(n_boot,) means of stratified bootstrap replicates of `values` (each stratum resampled
+    with replacement to its own size)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 1 or not np.isfinite(v).all():
+        raise ValueError("values must be a 1-d array of finite numbers")
+    rng = np.random.default_rng(seed)
+    total = np.zeros(n_boot)
+    for idx in _groups(len(v), strata):
+        draw = rng.integers(0, len(idx), size=(n_boot, len(idx)))
+        total += v[idx][draw].sum(axis=1)
+    return total / len(v)
+
+
+def summary(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED, level: float = LEVEL) -> dict:
+    """{mean, ci_low, ci_high, half_width, n} of `values`; the interval is None below 2 values."""
+    v = np.asarray(values, dtype=np.float64)
+    n = int(v.size)
+    if n == 0:
+        return {"mean": None, "ci_low": None, "ci_high": None, "half_width": None, "n": 0}
+    mean = float(v.mean())
+    if n < 2:
+        return {"mean": mean, "ci_low": None, "ci_high": None, "half_width": None, "n": n}
+    reps = bootstrap_means(v, strata, n_boot, seed)
+    lo, hi = np.quantile(reps, [(1 - level) / 2, (1 + level) / 2])
+    return {"mean": mean, "ci_low": float(lo), "ci_high": float(hi), "half_width": float((hi - lo) / 2), "n": n}
+
+
+def paired_delta(a, b, strata=None, n_boot: int = N_BOOT, seed: int = SEED, level: float = LEVEL) -> dict:
+    """summary() of b - a, scenario by scenario (a and b: the two planners' scores on the same
+    scenarios, in the same order)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired scores differ in shape: {a.shape} vs {b.shape}")
+    return summary(b - a, strata, n_boot, seed, level)
+
+
+def resolve(stat: dict, min: float | None = None, max: float | None = None) -> dict:  # noqa: A002 - the gate's own words
+    """A bound on a statistic resolved by its interval: {"verdict": pass | fail | inconclusive,
+    "scenarios_to_resolve": an estimate where inconclusive (n (half_width / margin)^2, the
+    half-width shrinking as 1 / sqrt(n); None when the mean sits on the bound)}."""
+    if (min is None) == (max is None):
+        raise ValueError("give exactly one of min and max")
+    lo, hi, mean, n = stat.get("ci_low"), stat.get("ci_high"), stat.get("mean"), stat.get("n", 0)
+    if mean is None or lo is None or hi is None:
+        return {"verdict": "inconclusive", "scenarios_to_resolve": None, "why": f"no interval (n = {n})"}
+    bound = min if min is not None else max
+    inside = (lo >= bound) if min is not None else (hi <= bound)
+    outside = (hi < bound) if min is not None else (lo > bound)
+    if inside:
+        return {"verdict": "pass", "scenarios_to_resolve": 0}
+    if outside:
+        return {"verdict": "fail", "scenarios_to_resolve": 0}
+    margin = abs(mean - bound)
+    need = None if margin == 0 else int(math.ceil(round(n * (stat["half_width"] / margin) ** 2, 6)))
+    return {"verdict": "inconclusive", "scenarios_to_resolve": need}
