@@ -71,3 +71,29 @@ def test_bad_input():
     with pytest.raises(ValueError):
         summary([1.0, 2.0], strata=["a"])
     assert summary([])["n"] == 0 and summary([])["mean"] is None
+
+
+def test_a_gate_on_an_interval_passes_fails_or_is_inconclusive(tmp_path):
+    """The release gates read paired intervals: pass only when the interval clears the bound;
+    an interval straddling it fails the release and says what would resolve it."""
+    from toolchain.errors import InputError
+    from toolchain.gate import evaluate_gates, load_gates, markdown
+
+    p = tmp_path / "gates.toml"
+    p.write_text('[[gate]]\nname = "pdms"\nmetric = "one_shot.delta.pdms"\nmin = -0.5\n'
+                 '[[gate]]\nname = "col"\nmetric = "closed_loop.delta.collision_rate"\nmax = 0.01\n')
+    g = load_gates(p)
+
+    def report(pdms, col):
+        return {"one_shot": {"delta": {"pdms": pdms}}, "closed_loop": {"delta": {"collision_rate": col}}}
+
+    iv = lambda m, lo, hi, n: {"mean": m, "ci_low": lo, "ci_high": hi, "half_width": (hi - lo) / 2, "n": n}   # noqa: E731
+    res = {r["name"]: r for r in evaluate_gates(report(iv(-0.1, -0.3, 0.1, 2000), iv(0.0, -0.004, 0.004, 300)), g)}
+    assert res["pdms"]["passed"] and res["pdms"]["verdict"] == "pass" and res["col"]["passed"]
+    res = {r["name"]: r for r in evaluate_gates(report(iv(-0.4, -0.7, -0.1, 2000), iv(0.03, 0.02, 0.04, 300)), g)}
+    assert res["pdms"]["verdict"] == "inconclusive" and not res["pdms"]["passed"]
+    assert res["pdms"]["scenarios_to_resolve"] == 18000 and "18000 scenarios" in res["pdms"]["reason"]
+    assert res["col"]["verdict"] == "fail" and not res["col"]["passed"]
+    assert "inconclusive" in markdown(list(res.values()))
+    with pytest.raises(InputError, match="physical range"):        # a rate above 1 in an interval is a damaged report
+        evaluate_gates(report(iv(0.0, -0.1, 0.1, 10), iv(0.5, 0.2, 1.4, 10)), g)

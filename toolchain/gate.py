@@ -7,6 +7,12 @@ gate a test case). Fail closed: a missing, null or NaN metric fails its gate.
                     slack in the metric's unit); the current value may be worse than the baseline's
                     by at most max(tolerance x |baseline|, absolute)
 
+A gate whose metric is an interval (`{mean, ci_low, ci_high, half_width, n}`, the paired
+statistics of `toolchain.evaluation.stats`) is resolved by the interval: it passes when the whole
+interval is on the allowed side of the bound, fails when it is all outside, and is *inconclusive*
+when it straddles the bound, which fails a release (fail closed) and says how many scenarios would
+resolve it.
+
 Both take an optional `range = [lo, hi]`: the metric's physical range. Without one it is inferred
 from the metric's name (`physical_range`): latencies (ms), distances (m), sizes (bytes), step and
 scene counts >= 0; rates, shares and fractions in [0, 1]; the evaluation's scores (pdms, nc, dac,
@@ -168,12 +174,44 @@ def lookup(report: dict, dotted: str):
     return cur
 
 
+INTERVAL_KEYS = {"mean", "ci_low", "ci_high", "half_width", "n"}
+
+
+def _interval_gate(g: dict, kind: str, stat: dict, where, what: str) -> dict:
+    """A bound on an interval metric, resolved by its interval (fail closed when inconclusive)."""
+    from toolchain.evaluation.stats import resolve
+
+    rng = _range_of(g)
+    for k in ("mean", "ci_low", "ci_high"):
+        v = stat.get(k)
+        if v is not None and (isinstance(v, bool) or not _is_num(v)):
+            raise InputError(where, f"{g['metric']}.{k} is {v!r}, not a number ({what})")
+        if v is not None and rng is not None and not rng[0] <= v <= rng[1]:
+            raise InputError(where, f"{g['metric']}.{k} = {v!r} is outside its physical range [{rng[0]:g}, {rng[1]:g}] ({what})")
+    thr = g[kind]
+    r = resolve(stat, **{kind: thr})
+    lo, hi, n = stat.get("ci_low"), stat.get("ci_high"), stat.get("n")
+    shown = "no interval" if lo is None else f"95 % interval [{lo:.4g}, {hi:.4g}], n = {n}"
+    why = {"pass": "", "fail": f"{shown}: outside the bound {thr:.6g}",
+           "inconclusive": f"inconclusive: {shown} straddles {thr:.6g}"
+                           + (f"; about {r['scenarios_to_resolve']} scenarios would resolve it" if r.get("scenarios_to_resolve") else "")}
+    mean = stat.get("mean")
+    margin = None if mean is None else round((thr - mean) if kind == "max" else (mean - thr), 6)
+    return {"name": g["name"], "metric": g["metric"], "value": mean, "bound": kind, "threshold": thr, "margin": margin,
+            "interval": None if lo is None else [lo, hi], "n": n, "verdict": r["verdict"],
+            "scenarios_to_resolve": r.get("scenarios_to_resolve"), "passed": r["verdict"] == "pass", "reason": why[r["verdict"]]}
+
+
 def evaluate_gates(report: dict, gates: dict, baseline: dict | None = None,
                    report_where: str | Path = "report", baseline_where: str | Path = "baseline") -> list[dict]:
     results = []
     for g in gates["gate"]:
         kind = next(k for k in ("max", "min", "equals") if k in g)
         thr = g[kind]
+        raw = lookup(report, g["metric"])
+        if isinstance(raw, dict) and INTERVAL_KEYS <= set(raw) and kind != "equals":
+            results.append(_interval_gate(g, kind, raw, report_where, f"gate {g['name']!r}"))
+            continue
         v = _value(report, g["metric"], report_where, _range_of(g), kind == "equals", f"gate {g['name']!r}")
         if v is None:
             ok, margin, why = False, None, "metric missing, null or not finite"
