@@ -45,6 +45,12 @@ def test_stratified_resampling_keeps_each_strata_size():
     assert bootstrap_means(v, None, n_boot=200).std() > 0.01
 
 
+def test_small_strata_are_pooled_so_they_add_variance():
+    """Ten strata of one scenario each would resample to themselves (zero width); pooled, they vary."""
+    v = np.arange(10.0)
+    assert bootstrap_means(v, [f"k{i}" for i in range(10)], n_boot=200).std() > 0.3
+
+
 def test_reproducible_and_seeded():
     x = np.random.default_rng(3).normal(size=50)
     assert summary(x) == summary(x)
@@ -56,9 +62,12 @@ def test_resolve_by_the_interval():
     assert resolve(s, min=-0.5)["verdict"] == "pass"
     assert resolve(s, min=0.1)["verdict"] == "fail"
     r = resolve(s, min=-0.3)                  # straddles: inconclusive (fails a release), how many would resolve
-    assert r["verdict"] == "inconclusive" and r["scenarios_to_resolve"] == 400
+    assert r["verdict"] == "inconclusive" and r["scenarios_to_resolve"] == 400       # 100 x (0.2 / 0.1)^2
+    lop = {"mean": -0.2, "ci_low": -0.25, "ci_high": 0.3, "half_width": 0.275, "n": 100}
+    assert resolve(lop, min=-0.24)["scenarios_to_resolve"] == 157   # the side toward the bound (0.05), not the half-width
     assert resolve(s, max=0.05)["verdict"] == "pass" and resolve(s, max=-0.5)["verdict"] == "fail"
     assert resolve(summary([1.0]), min=0.0)["verdict"] == "inconclusive"     # no interval from one scenario
+    assert resolve(dict(s, mean=float("nan")), min=0.0)["verdict"] == "inconclusive"
     with pytest.raises(ValueError):
         resolve(s, min=0.0, max=1.0)
 

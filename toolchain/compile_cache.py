@@ -51,6 +51,7 @@ def compiled(fn):
 
 
 CODE_PACKAGES = ("teacher", "quant", "toolchain/planning", "toolchain/diffusion")
+CODE_FILES = ("toolchain/compile_cache.py",)        # INDUCTOR_OPTIONS: how the stages are compiled
 
 
 def code_digest() -> str:
@@ -61,10 +62,15 @@ def code_digest() -> str:
 
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
-    for pkg in CODE_PACKAGES:
-        for f in sorted((root / pkg).glob("*.py")):
-            h.update(f"{pkg}/{f.name}\0".encode())
-            h.update(f.read_bytes())
+    files = [(f"{pkg}/{f.name}", f) for pkg in CODE_PACKAGES for f in sorted((root / pkg).glob("*.py"))]
+    files += [(name, root / name) for name in CODE_FILES]
+    missing = [pkg for pkg in CODE_PACKAGES if not any(n.startswith(pkg + "/") for n, _ in files)]
+    if missing:                          # an install without its sources (zip, .pyc only): no stable key
+        raise RuntimeError(f"cannot key the compiled runtime: no Python sources for {missing} under {root}")
+    for name, f in files:
+        h.update(f"{name}\0".encode())
+        h.update(f.read_bytes())
+    h.update(repr(sorted(INDUCTOR_OPTIONS.items())).encode())
     return h.hexdigest()[:12]
 
 

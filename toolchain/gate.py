@@ -186,7 +186,7 @@ def _interval_gate(g: dict, kind: str, stat: dict, where, what: str) -> dict:
         v = stat.get(k)
         if v is not None and (isinstance(v, bool) or not _is_num(v)):
             raise InputError(where, f"{g['metric']}.{k} is {v!r}, not a number ({what})")
-        if v is not None and rng is not None and not rng[0] <= v <= rng[1]:
+        if v is not None and rng is not None and math.isfinite(v) and not rng[0] <= v <= rng[1]:   # NaN: fails closed below
             raise InputError(where, f"{g['metric']}.{k} = {v!r} is outside its physical range [{rng[0]:g}, {rng[1]:g}] ({what})")
     thr = g[kind]
     r = resolve(stat, **{kind: thr})
@@ -196,6 +196,7 @@ def _interval_gate(g: dict, kind: str, stat: dict, where, what: str) -> dict:
            "inconclusive": f"inconclusive: {shown} straddles {thr:.6g}"
                            + (f"; about {r['scenarios_to_resolve']} scenarios would resolve it" if r.get("scenarios_to_resolve") else "")}
     mean = stat.get("mean")
+    mean = mean if _is_num(mean) and not isinstance(mean, bool) and math.isfinite(mean) else None
     margin = None if mean is None else round((thr - mean) if kind == "max" else (mean - thr), 6)
     return {"name": g["name"], "metric": g["metric"], "value": mean, "bound": kind, "threshold": thr, "margin": margin,
             "interval": None if lo is None else [lo, hi], "n": n, "verdict": r["verdict"],

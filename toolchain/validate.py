@@ -201,11 +201,11 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     batch = val.gather(idx[:1])
     deploy_rt, _ = load_artifact(artifact, int8_kernel="int", fp16="fp32")
     deploy_rt.state.count_calls = False
-    eager_check = host_check(Planner(deploy_rt, schedule, pcfg), deploy_rt, batch, host, runs, "fp32")
-    # the deployable as it plans (its compiled runtime on the CPU; the compiled-path model), and eagerly
-    host_rows = ({"deployable": host_check_compiled(dplanner, deploy, schedule, pcfg, batch, host, runs),
-                  "deployable_eager": eager_check} if engine == "aoti" and "compiled" in host.values
-                 else {"deployable": eager_check})
+    # the deployable eagerly (against op replay: `deployable`, the key baselines compare) and, when it
+    # plans through its compiled runtime and the host profile has the compiled-path model, as it plans
+    host_rows = {"deployable": host_check(Planner(deploy_rt, schedule, pcfg), deploy_rt, batch, host, runs, "fp32")}
+    if engine == "aoti" and "compiled" in host.values:
+        host_rows["deployable_compiled"] = host_check_compiled(dplanner, deploy, schedule, pcfg, batch, host, runs)
     host_rows["teacher"] = host_check(Planner(teacher, schedule, pcfg), teacher, batch, host, max(3, runs // 4), "fp32")
     latency = {"scenes": 1, "candidates": K, "host_profile": host.path, "host": host_rows}
     if student_path is not None:

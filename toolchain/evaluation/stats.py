@@ -12,10 +12,16 @@ Every metric and delta is reported as {mean, ci_low, ci_high, half_width, n}; a 
 resolved by the interval (`resolve`): pass when the whole interval is on the allowed side, fail
 when the whole interval is outside, inconclusive when it straddles the bound, with an estimate of
 the scenarios that would resolve it (the half-width shrinks as 1 / sqrt(n)).
+
+Strata smaller than MIN_STRATUM are pooled (a stratum of one would add no variance). A known
+limit: a sample with no variance at all (300 scenarios, not one collision flipped) gets a
+zero-width interval; for rare events that says "not seen", not "impossible" (the rule of three:
+a true rate up to 3 / n is consistent with zero events in n).
 """
 
 from __future__ import annotations
 
+import builtins
 import math
 from collections import defaultdict
 
@@ -24,6 +30,7 @@ import numpy as np
 N_BOOT = 2000
 SEED = 20261216
 LEVEL = 0.95
+MIN_STRATUM = 5     # smaller strata are pooled: a stratum of one resamples to itself and adds no variance
 
 
 def _groups(n: int, strata) -> list[np.ndarray]:
@@ -34,7 +41,17 @@ def _groups(n: int, strata) -> list[np.ndarray]:
     by = defaultdict(list)
     for i, s in enumerate(strata):
         by[s].append(i)
-    return [np.asarray(by[k]) for k in sorted(by, key=str)]
+    groups = [np.asarray(by[k]) for k in sorted(by, key=str)]
+    small = [g for g in groups if len(g) < MIN_STRATUM]
+    if len(small) > 1 or (small and len(groups) > 1):
+        pooled = np.sort(np.concatenate(small))
+        groups = [g for g in groups if len(g) >= MIN_STRATUM]
+        if len(pooled) < MIN_STRATUM and groups:         # still too small: joins the smallest large stratum
+            groups.sort(key=len)
+            groups[0] = np.sort(np.concatenate([groups[0], pooled]))
+        else:
+            groups.append(pooled)
+    return groups
 
 
 def bootstrap_means(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED) -> np.ndarray:
@@ -76,12 +93,15 @@ def paired_delta(a, b, strata=None, n_boot: int = N_BOOT, seed: int = SEED, leve
 
 def resolve(stat: dict, min: float | None = None, max: float | None = None) -> dict:  # noqa: A002 - the gate's own words
     """A bound on a statistic resolved by its interval: {"verdict": pass | fail | inconclusive,
-    "scenarios_to_resolve": an estimate where inconclusive (n (half_width / margin)^2, the
-    half-width shrinking as 1 / sqrt(n); None when the mean sits on the bound)}."""
+    "scenarios_to_resolve": an estimate where inconclusive (n (side / margin)^2, side the interval's
+    reach from the mean toward the bound, shrinking as 1 / sqrt(n); at least n + 1; None when the
+    mean sits on the bound)}."""
     if (min is None) == (max is None):
         raise ValueError("give exactly one of min and max")
     lo, hi, mean, n = stat.get("ci_low"), stat.get("ci_high"), stat.get("mean"), stat.get("n", 0)
-    if mean is None or lo is None or hi is None:
+    nums = (lo, hi, mean)
+    if any(v is None or isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in nums) \
+            or not isinstance(n, int) or isinstance(n, bool) or n < 2:
         return {"verdict": "inconclusive", "scenarios_to_resolve": None, "why": f"no interval (n = {n})"}
     bound = min if min is not None else max
     inside = (lo >= bound) if min is not None else (hi <= bound)
@@ -90,6 +110,7 @@ def resolve(stat: dict, min: float | None = None, max: float | None = None) -> d
         return {"verdict": "pass", "scenarios_to_resolve": 0}
     if outside:
         return {"verdict": "fail", "scenarios_to_resolve": 0}
-    margin = abs(mean - bound)
-    need = None if margin == 0 else int(math.ceil(round(n * (stat["half_width"] / margin) ** 2, 6)))
+    # the interval's side toward the bound (percentile intervals are not symmetric) shrinks as 1 / sqrt(n)
+    margin, side = abs(mean - bound), ((mean - lo) if min is not None else (hi - mean))
+    need = None if margin == 0 else builtins.max(n + 1, int(math.ceil(round(n * (side / margin) ** 2, 6))))
     return {"verdict": "inconclusive", "scenarios_to_resolve": need}

@@ -335,9 +335,12 @@ class ValidateStage(Stage):
 
         if self.cfg.host_profile:
             return Path(load_host_profile(self.cfg.host_profile).path)
+        from toolchain.compile_cache import default_engine
+
         p = self.run.root / "host" / "host.toml"
-        if not p.is_file():
-            write_host_profile(p, calibrate_host(compiled=None if self.cfg.host_compiled else False))
+        compiled = self.cfg.host_compiled and default_engine() != "eager"
+        if not p.is_file() or (compiled and "compiled" not in load_host_profile(p).values):
+            write_host_profile(p, calibrate_host(compiled=compiled))     # (again, when the compiled model is wanted and absent)
         return Path(load_host_profile(p).path)
 
     def resolved(self):

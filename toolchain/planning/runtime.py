@@ -152,9 +152,14 @@ BUILD_ORDER = ("selection", "encoder", "step", "input")     # longest compile fi
 
 
 def _compile_stage(planner, args, name: str, B: int, K: int):
-    """One stage's compile in a build worker: (name, files, seconds)."""
+    """One stage's compile in a build worker: (name, files, seconds). A failure comes back as a
+    RuntimeError carrying the worker's traceback (torch's compile errors do not all unpickle)."""
     t0 = time.perf_counter()
-    files = compile_program(planner.stages_eager[name], args, B, K)
+    try:
+        files = compile_program(planner.stages_eager[name], args, B, K)
+    except Exception:                   # noqa: BLE001 - re-raised with its text, in a form that crosses processes
+        import traceback
+        raise RuntimeError(f"compiling the planning stage {name!r} failed:\n{traceback.format_exc()}") from None
     return name, files, round(time.perf_counter() - t0, 1)
 
 
@@ -197,10 +202,14 @@ def build_runtime(planner, batch: dict[str, torch.Tensor], path: str | Path, pro
 
         with ProcessPoolExecutor(max_workers=min(workers, len(STAGE_NAMES)), mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_compile_stage, planner, ex[name], name, B_EXAMPLE, K) for name in BUILD_ORDER]
-            for f in as_completed(futures):
-                name, files[name], timings[name] = f.result()
-                if progress:
-                    progress(f"{name} done ({timings[name]} s)")
+            try:
+                for f in as_completed(futures):
+                    name, files[name], timings[name] = f.result()
+                    if progress:
+                        progress(f"{name} done ({timings[name]} s)")
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)     # one stage failed: do not wait for the others
+                raise
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     package_aoti(str(path), {name: files[name] for name in STAGE_NAMES})
     return {"compile_s": {name: timings[name] for name in STAGE_NAMES}, "workers": workers}
