@@ -43,13 +43,16 @@ def calibration_indices(n_train: int, cfg: QuantConfig) -> np.ndarray:
 
 @torch.no_grad()
 def plan_scenes(model, schedule: NoiseSchedule, pcfg: PlannerConfig, ds, idx: np.ndarray, batch: int, seed: int,
-                progress: Progress | None = None) -> torch.Tensor:
-    """Selected plans (S, F, 3) for the scenes idx, batch by batch; batch b uses noise seed + b.
-    `model` may be a ready Planner (a compiled one: its own config is used)."""
+                progress: Progress | None = None, style: int | None = None) -> torch.Tensor:
+    """Selected plans (S, F, 2) for the scenes idx, batch by batch; batch b uses noise seed + b.
+    `model` may be a ready Planner (a compiled one: its own config is used). `style`: command
+    every scene with this style index instead of its own (the same noise for every style)."""
     planner = model if isinstance(model, Planner) else Planner(model, schedule, pcfg)
     out = []
     for b, lo in enumerate(range(0, len(idx), batch)):
-        out.append(planner.plan(ds.gather(idx[lo:lo + batch]), seed=seed + b).plan[..., :2])
+        bt = ds.gather(idx[lo:lo + batch])
+        st = None if style is None else torch.full_like(bt["style"], style)
+        out.append(planner.plan(bt, style=st, seed=seed + b).plan[..., :2])
         if progress is not None:
             progress.update(len(idx[lo:lo + batch]))
     return torch.cat(out)

@@ -48,6 +48,28 @@ def _errors(pred: dict, stages: dict, total: dict) -> dict:
     return err
 
 
+def style_sweep(planner, schedule, pcfg, ds, idx, seed: int) -> dict:
+    """Each scene planned under each style command with the same noise: mean planned speed per
+    command and the paired differences aggressive - normal and normal - conservative (m/s, with
+    95 % intervals, `toolchain.evaluation.stats`); `ordered` when both intervals lie above 0."""
+    from quant.calibrate import plan_scenes
+    from toolchain.evaluation.stats import paired_delta, summary
+    from toolchain.planning.scene import DT
+    from toolchain.synth.config import STYLES
+
+    speed = {}
+    for i, s in enumerate(STYLES):
+        p = plan_scenes(planner, schedule, pcfg, ds, idx, 16, seed, style=i).double()          # (S, F, 2)
+        steps = torch.diff(torch.cat([torch.zeros_like(p[:, :1]), p], 1), dim=1).norm(dim=-1)
+        speed[s] = (steps.sum(1) / (p.shape[1] * DT)).numpy()
+    an = paired_delta(speed["normal"], speed["aggressive"])
+    nc = paired_delta(speed["conservative"], speed["normal"])
+    r4 = lambda d: {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}   # noqa: E731
+    return {"scenes": int(len(idx)), "mean_speed": {s: r4(summary(v)) for s, v in speed.items()},
+            "aggressive_minus_normal": r4(an), "normal_minus_conservative": r4(nc),
+            "ordered": bool(an["ci_low"] is not None and nc["ci_low"] is not None and an["ci_low"] > 0 and nc["ci_low"] > 0)}
+
+
 def host_check(planner, model, batch, host, runs: int, default_precision: str) -> dict:
     """Measured stages (wall and thread CPU time, one thread) against the two host models: op replay
     (`predicted`, the host model) and the roofline on the host profile (`predicted_roofline`, the
@@ -170,10 +192,15 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     tplans = plan_scenes(teacher, schedule, pcfg, val, idx, 16, seed)
     dplans = plan_scenes(dplanner, schedule, pcfg, val, idx, 16, seed)
     ade, fde = ade_fde(dplans, tplans)
+    styles = style_sweep(dplanner, schedule, pcfg, val, idx, seed)
     fidelity = {"engine": engine,
                 "open_loop": {"scenes": int(len(idx)), "split": "val", "teacher_sampler": f"DDIM-{len(deploy.timesteps)}",
                               "candidates": K, "guidance": pcfg.guidance.mode, "selection": pcfg.selection.mode,
-                              "ade_m": _summ(ade), "fde_m": _summ(fde)}}
+                              "ade_m": _summ(ade), "fde_m": _summ(fde)},
+                "style_sweep": styles,
+                # the deployable's planned speed follows the style command on the same scenes (same noise):
+                # aggressive > normal > conservative, both paired differences' intervals above 0
+                "style_ordering_holds": styles["ordered"]}
     out = Path(out)
     figures = _open_loop_figures(out, val, idx, tplans, dplans, ade, fde)
     kept: dict = {}
@@ -195,7 +222,8 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
                                    "delta": {k: (None if t.get(k) is None or d.get(k) is None else round(d[k] - t[k], 4)) for k in keys},
                                    "deployable_speed_by_style": speeds}
         ok = all(v is not None for v in speeds.values())
-        fidelity["style_ordering_holds"] = bool(ok and speeds["aggressive"] > speeds["normal"] > speeds["conservative"])
+        # by the logs' own styles (different scenes per style: confounded by what the scenes hold; reported, not gated)
+        fidelity["closed_loop"]["speed_order_by_log_style"] = bool(ok and speeds["aggressive"] > speeds["normal"] > speeds["conservative"])
     # latency
     host = validate_host_profile(host_profile, out)     # --host-profile, else calibrated into OUT/host.toml
     batch = val.gather(idx[:1])
@@ -283,7 +311,16 @@ def report_markdown(r: dict) -> str:
                   "|---|" + "---:|" * len(cl["teacher"])]
         for who in ("teacher", "deployable", "delta"):
             lines.append(f"| {who} | " + " | ".join("" if v is None else f"{v:.4g}" for v in cl[who].values()) + " |")
-        lines += ["", f"Style ordering of mean speed holds: {f['style_ordering_holds']} ({cl['deployable_speed_by_style']})", ""]
+        lines += ["", f"Closed-loop mean speed by the logs' own styles (different scenes per style, not gated): "
+                      f"{cl['deployable_speed_by_style']}", ""]
+    sw = f.get("style_sweep")
+    if sw:
+        lines += [f"Style command on the same {sw['scenes']} val scenes, same noise (mean planned speed, m/s): "
+                  + ", ".join(f"{s} {v['mean']:.3f}" for s, v in sw["mean_speed"].items())
+                  + f"; aggressive - normal {sw['aggressive_minus_normal']['mean']:+.3f} [{sw['aggressive_minus_normal']['ci_low']}, "
+                  f"{sw['aggressive_minus_normal']['ci_high']}], normal - conservative {sw['normal_minus_conservative']['mean']:+.3f} "
+                  f"[{sw['normal_minus_conservative']['ci_low']}, {sw['normal_minus_conservative']['ci_high']}]: ordering holds "
+                  f"{f['style_ordering_holds']}", ""]
     figs = r.get("figures") or []
     if figs:
         lines += ["Worst fidelity cases (magenta: teacher, cyan: deployable):", ""]
