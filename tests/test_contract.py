@@ -79,6 +79,10 @@ def test_validate_runs_at_the_manifests_k_and_finds_its_dataset(art, smoke_run, 
     r = json.loads((tmp_path / "v" / "report.json").read_text())
     assert r["latency"]["candidates"] == 4 and r["fidelity"]["open_loop"]["candidates"] == 4
     assert "K = 4" in (tmp_path / "v" / "report.md").read_text()
+    # the style ordering gate reads a paired sweep: the same scenes under each style command
+    sw = r["fidelity"]["style_sweep"]
+    assert sw["scenes"] == 2 and set(sw["mean_speed"]) == {"aggressive", "normal", "conservative"}
+    assert sw["aggressive_minus_normal"]["n"] == 2 and r["fidelity"]["style_ordering_holds"] is sw["ordered"]
 
 
 # ---- fault 2: the student's timesteps ------------------------------------------------------------------
