@@ -63,15 +63,23 @@ def _close(a, b, exact: bool):
 
 
 def test_torch_compile_plans_equal_eager(models, dataset_dir):
-    """The deployable's network with every layer FP32 under torch.compile plans what it plans
-    eagerly (no rounding boundary to flip: a tight bound on the compiled graph itself)."""
+    """The deployable's network with every layer FP32, its denoising step under torch.compile,
+    plans what it plans eagerly (no rounding boundary to flip: a tight bound on the compiled graph
+    itself). The step is the stage the call runs 15 times and the one with the network and the
+    guidance; all four stages compiled are covered by the AOTI package's tests below (compiling
+    the other three here too cost a minute of the suite)."""
+    from toolchain.compile_cache import compiled
+
     teacher, deploy, norm = models
     fp32 = default_policy(teacher, all_fp32=True)
     m = DeployModel.from_packed(teacher.cfg, norm, pack(teacher, fp32), fp32, deploy.timesteps, "int", "fp32")
     b = _batch(dataset_dir, 6)
     eager = Planner(m, NoiseSchedule(), _cfg())
-    comp = Planner(m, NoiseSchedule(), _cfg(), engine="compile")
+    comp = Planner(m, NoiseSchedule(), _cfg())
+    comp.stages["step"] = compiled(comp.stages_eager["step"])
     _close(comp.plan(b, seed=5), eager.plan(b, seed=5), exact=True)
+    whole = Planner(m, NoiseSchedule(), _cfg(), engine="compile")         # --engine compile wraps all four stages
+    assert all(whole.stages[k] is not whole.stages_eager[k] for k in whole.stages_eager)
 
 
 MANIFEST = {"manifest_sha256": "0123456789abcdef" * 4}        # the runtime cache's key; a stand-in artifact digest
