@@ -43,11 +43,10 @@ import numpy as np
 import torch
 import torch.utils._pytree as pytree
 
-from toolchain.latency.model import GEMMS, Trace, tracing
+from toolchain.latency.model import Trace, tracing
 from toolchain.latency.replay import _median_call, eager_op_time, measure_ops
 
 CONSTANTS = ("call_us", "leaf_us", "kernel_us", "gemm_us", "fusion")
-GEMM_NAMES = set(GEMMS.values())
 ROWS = 3                # the leading (dynamic) dimension of every workload's example
 
 
@@ -61,7 +60,7 @@ def kernels(trace: Trace) -> dict:
             c["ops"].append(op)
         elif op.kind == "view":
             c["views"] += 1
-        elif op.kind == "gemm" or op.name in GEMM_NAMES:
+        elif op.kind == "gemm":
             c["gemms"].append(op)
             c["_open"] = False
         else:
@@ -74,11 +73,16 @@ def kernels(trace: Trace) -> dict:
     return calls
 
 
+def _replayed(table: list, op) -> float:
+    """The op's replayed seconds (0 where it has no kept signature or could not be replayed)."""
+    return (table[op.sig] or 0.0) if 0 <= op.sig < len(table) else 0.0
+
+
 def features(trace: Trace, call: str, c: dict, table: list, floor_s: float) -> np.ndarray:
     """What the constants multiply: (1 call, tensors in and out, fused kernels, matrix products,
     us of eager compute in the fused kernels: each op's replayed time less the replay floor)."""
     leaves = trace.scope.leaves.get(call, 0) if trace.scope is not None else 0
-    compute = sum(max(0.0, (table[op.sig] or 0.0) - floor_s) for k in c["fused"] for op in k)
+    compute = sum(max(0.0, _replayed(table, op) - floor_s) for k in c["fused"] for op in k)
     return np.array([1.0, float(leaves), float(len(c["fused"])), float(len(c["gemms"])), compute * 1e6])
 
 
@@ -107,7 +111,7 @@ def price_compiled(trace: Trace, profile, table: list[float | None] | None = Non
                 st["eager_s"] += t
                 st["eager_ops"] += 1
             continue
-        gemm = sum(table[op.sig] or 0.0 for op in c["gemms"])
+        gemm = sum(_replayed(table, op) for op in c["gemms"])
         t = gemm + float(features(trace, call, c, table, floor) @ coef)
         st["s"] += t
         st["gemm_s"] += gemm
@@ -250,7 +254,7 @@ def calibrate_compiled(progress=None, rounds: int = 5, names: tuple[str, ...] | 
         table = measure_ops(trace)
         (cname, c), = [(k, v) for k, v in kernels(trace).items() if k]
         rows.append(features(trace, cname, c, table, floor))
-        known_s.append(sum(table[op.sig] or 0.0 for op in c["gemms"]))      # the products at their replayed time
+        known_s.append(sum(_replayed(table, op) for op in c["gemms"]))      # the products at their replayed time
         order.append(name)
     X = np.stack(rows)
     y = (np.array([per[n] for n in order]) - np.array(known_s)) * 1e6          # us

@@ -63,7 +63,6 @@ class Op:
     autograd: bool = False        # recorded by autograd (grad mode on) or replayed in a backward pass
     sig: int = -1                 # index of its signature in `Trace.samples` (when the trace keeps inputs)
     program: str = ""             # the compiled program call it runs inside ("step#3"), "" outside any
-    elements: float = 0.0         # the larger of its outputs' and its largest input's element counts
 
 
 def _tensors(x):
@@ -160,9 +159,8 @@ class _Tracer(TorchDispatchMode):
         frac = (sum(t.numel() * t.element_size() for t in fl) / max(1.0, b_in + b_out))
         stage, layer, prec = self.scope.current(kind, func)
         grad = torch.is_grad_enabled() or torch._C._current_graph_task_id() != -1
-        elems = 0.0 if view else float(max(sum(o.numel() for o in outs), max((t.numel() for t in ins), default=0)))
         self.ops.append(Op(func._overloadpacket.__name__, kind, flops, b_in, b_out, prec, stage, layer, frac, grad, sig,
-                           self.scope.program, elems))
+                           self.scope.program))
         return out
 
 
