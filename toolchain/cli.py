@@ -74,6 +74,30 @@ def cmd_data_synth(args) -> int:
     return EXIT_OK
 
 
+# ---- data bench ----------------------------------------------------------------------------------
+def cmd_data_bench(args) -> int:
+    from dataclasses import replace
+
+    from toolchain.evaluation.bank import BANK_PRESETS, build_bank
+
+    cfg = BANK_PRESETS[args.preset]
+    over = {k: v for k, v in (("seed", args.seed), ("logs", args.logs), ("closed_loop", args.closed_loop)) if v is not None}
+    try:
+        cfg = replace(cfg, **over)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    forbidden = (20261214,) + tuple(args.exclude_seed or ())
+    doc = build_bank(cfg, args.out, workers=args.workers, quiet=args.quiet, force=args.force, forbidden_seeds=forbidden)
+    sm = doc["summary"]
+    lines = [f"wrote bank {doc['digest']} to {args.out}: {sm['logs']} logs, {sm['one_shot']} one-shot scenes, "
+             f"{sm['closed_loop']} closed-loop scenarios (seed {cfg.seed})",
+             "  one-shot by kind:    " + ", ".join(f"{k} {v}" for k, v in sm["one_shot_by_kind"].items()),
+             "  closed loop by kind: " + ", ".join(f"{k} {v}" for k, v in sm["closed_loop_by_kind"].items()),
+             "  by style (one-shot): " + ", ".join(f"{k} {v}" for k, v in sm["one_shot_by_style"].items())]
+    _emit(args, {"digest": doc["digest"], "path": str(args.out), "config": doc["config"], "summary": sm}, "\n".join(lines))
+    return EXIT_OK
+
+
 # ---- data build ----------------------------------------------------------------------------------
 def cmd_data_build(args) -> int:
     from toolchain.dataset.build import BuildConfig, build
@@ -513,7 +537,7 @@ def cmd_evaluate(args) -> int:
     bad = [n for n in names if n not in known]
     if bad or not names:
         raise InputError(None, f"unknown planners {bad} (choose from {', '.join(sorted(known))})")
-    data = _recorded_dataset(args.data, args.artifact, args.model)
+    data = None if args.bank is not None else _recorded_dataset(args.data, args.artifact, args.model)
     _artifact_defaults(args, args.artifact)
     planners = {}
     note = ""
@@ -550,6 +574,8 @@ def cmd_evaluate(args) -> int:
             planners["constant-velocity"] = ConstantVelocityPlanner()
         else:
             planners["log-replay"] = LogReplayPlanner()
+    if args.bank is not None:
+        return _evaluate_bank(args, planners, note)
     if (args.rrd or args.render) and args.mode != "closed":
         raise InputError(None, "--rrd and --render record closed-loop rollouts: use --mode closed")
     kept: list = []
@@ -583,6 +609,48 @@ def cmd_evaluate(args) -> int:
             f.write(md + "\n")
     if args.json:
         print(json.dumps(res, indent=2, sort_keys=True, default=_json_default))
+    else:
+        print(md)
+    return EXIT_OK
+
+
+def _evaluate_bank(args, planners: dict, note: str) -> int:
+    """`sddt evaluate --bank`: both tiers (or one) on a benchmark bank, sharded under torchrun; rank 0
+    prints and writes report.json / report.md."""
+    from toolchain.atomic import atomic_file, finite, write_json
+    from toolchain.dataset.features import FeatureConfig
+    from toolchain.evaluation.bank import load_bank
+    from toolchain.evaluation.bank_eval import evaluate_bank, markdown
+    from toolchain.evaluation.evaluate import _features_dict
+    from toolchain.evaluation.tiers import TierSettings, shard_from_env
+
+    if args.record or args.rrd or args.render:
+        raise InputError(None, "--record, --rrd and --render record split evaluations; not with --bank")
+    if args.reference is not None and args.reference not in planners:
+        raise InputError(None, f"--reference {args.reference!r} is not one of the planners {list(planners)}")
+    feats = {n: _features_dict(p.features) for n, p in planners.items() if getattr(p, "features", None)}
+    if len({json.dumps(f, sort_keys=True) for f in feats.values()}) > 1:
+        raise InputError(None, f"the models were trained on different feature settings ({sorted(feats)}): evaluate them separately")
+    fcfg = FeatureConfig(**next(iter(feats.values()))) if feats else FeatureConfig()
+    bank = load_bank(args.bank)
+    tiers = ("one_shot", "closed_loop") if args.tier == "both" else (args.tier.replace("-", "_"),)
+    settings = TierSettings(seed=args.seed, chunk=args.chunk, reactive=args.reactive, closed_loop_scenarios=args.scenarios)
+    shard = shard_from_env()
+    rep = evaluate_bank(bank, planners, fcfg, tiers, settings, reference=args.reference, shard=shard, quiet=args.quiet,
+                        shard_dir=None if args.out is None else args.out / "shards")
+    if not shard.main:
+        return EXIT_OK
+    rep["note"] = note
+    rep["world_size"] = shard.world
+    rep = finite(rep)
+    md = markdown(rep)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_json(args.out / "report.json", rep)
+        with atomic_file(args.out / "report.md", "w") as f:
+            f.write(md + "\n")
+    if args.json:
+        print(json.dumps({k: v for k, v in rep.items()}, indent=2, sort_keys=True, default=_json_default))
     else:
         print(md)
     return EXIT_OK
@@ -658,6 +726,26 @@ def build_parser() -> argparse.ArgumentParser:
     common(s)
     s.set_defaults(func=cmd_data_synth)
 
+    bb = dsub.add_parser("bench", help="build a held-out benchmark bank (one-shot scenes and closed-loop scenarios)",
+                         description="Simulate drive logs from the bank's own seed (never a training seed), label every "
+                                     "one-shot instant and closed-loop window by kind (free road, curve, slow leader, queue, "
+                                     "merge, signalized intersection, pedestrian crossing, parked car, cyclist) and style, "
+                                     "and write OUT/bank.json (content-addressed: its digest names the bank in every report) "
+                                     "beside OUT/logs/. `sddt evaluate --bank OUT` and validate read it.")
+    bb.add_argument("--out", type=Path, required=True, help="the bank directory")
+    bb.add_argument("--preset", choices=("smoke", "default", "paper"), default="default",
+                    help="size: smoke (6 logs), default (252 logs: 2,016 one-shot scenes, 300 closed-loop scenarios), "
+                         "paper (1,002 logs: 8,016 and 1,200)")
+    bb.add_argument("--seed", type=int, default=None, help="the bank's seed (default 20261299; a training data seed is refused)")
+    bb.add_argument("--logs", type=_positive(int), default=None, help="logs to simulate (a multiple of 3; default: the preset's)")
+    bb.add_argument("--closed-loop", type=int, default=None, help="closed-loop scenarios to list (default: the preset's)")
+    bb.add_argument("--exclude-seed", type=int, action="append", default=None,
+                    help="another training data seed the bank must not use (repeatable; 20261214, the default data's, always is)")
+    bb.add_argument("--workers", type=_positive(int), default=None, help="processes (default: one per CPU)")
+    bb.add_argument("--force", action="store_true", help="write into an --out directory that holds other files")
+    common(bb)
+    bb.set_defaults(func=cmd_data_bench)
+
     b = dsub.add_parser("build", help="turn drive logs into training samples",
                         description="Cut ego-centric training samples from every log of LOGS_DIR, split by scene into "
                                     "train/val/test, compute normalisation statistics and write safetensors shards.")
@@ -714,6 +802,15 @@ def _add_evaluate(sub) -> None:
                    help="the dataset directory (its manifest names the logs; default: the one the first --artifact or "
                         "--model records, verified by its content hash)")
     e.add_argument("--logs", type=Path, default=None, help="the logs directory, if not where the dataset was built from")
+    e.add_argument("--bank", type=Path, default=None,
+                   help="evaluate on a benchmark bank (sddt data bench) instead of a dataset split: the one-shot and closed-loop "
+                        "tiers with paired 95 %% intervals, report.json / report.md in --out; under torchrun the scenarios are "
+                        "sharded across the ranks and merged in bank order")
+    e.add_argument("--tier", choices=("both", "one-shot", "closed-loop"), default="both", help="--bank: which tiers (default both)")
+    e.add_argument("--scenarios", type=_positive(int), default=None, help="--bank: the first N closed-loop scenarios (default all)")
+    e.add_argument("--chunk", type=_positive(int), default=32,
+                   help="--bank: scenes per planner batch and per unit of sharded work (default 32; part of the result's identity)")
+    e.add_argument("--reference", default=None, help="--bank: the planner the deltas are taken against (default the first)")
     e.add_argument("--split", default="test", choices=("train", "val", "test"))
     e.add_argument("--mode", choices=("closed", "open"), default="closed")
     e.add_argument("--reactive", action="store_true", help="closed loop: agents follow their paths under IDM instead of replaying")

@@ -27,6 +27,8 @@ the scene gives the other agents' boxes on the same time grid, the drivable area
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -103,12 +105,24 @@ def savgol(x: np.ndarray, deriv: int, window: int = 9, order: int = 2, dt: float
     c = savgol_coeffs(window, order, deriv, dt)
     out = np.empty_like(x)
     out[m:len(x) - m] = np.convolve(x, c[::-1], mode="valid")
-    t = np.arange(window, dtype=np.float64) * dt
-    for sl, seg in ((slice(0, m), x[:window]), (slice(len(x) - m, len(x)), x[-window:])):
-        poly = np.polynomial.polynomial.Polynomial.fit(t, seg, order).deriv(deriv) if deriv else np.polynomial.polynomial.Polynomial.fit(t, seg, order)
-        idx = np.arange(m) if sl.start == 0 else np.arange(window - m, window)
-        out[sl] = poly(t[idx])
+    head, tail = _edge_rows(window, order, deriv, float(dt))
+    out[:m] = head @ x[:window]
+    out[len(x) - m:] = tail @ x[-window:]
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _edge_rows(window: int, order: int, deriv: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The linear maps from the first / last window of samples to the fitted polynomial's
+    `deriv`-th derivative at the first / last half-window's points (least squares, order `order`)."""
+    m = window // 2
+    t = np.arange(window, dtype=np.float64) * dt
+    P = np.linalg.pinv(np.vander(t, order + 1, increasing=True))              # samples -> coefficients
+    D = np.zeros((window, order + 1))
+    for k in range(deriv, order + 1):
+        D[:, k] = math.factorial(k) / math.factorial(k - deriv) * t ** (k - deriv)
+    M = D @ P
+    return M[:m].copy(), M[window - m:].copy()
 
 
 def kinematics(traj: np.ndarray, window: int = 9) -> dict[str, np.ndarray]:
@@ -180,30 +194,37 @@ def drivable_area_compliance(traj: np.ndarray, ego_size, polygons: list[np.ndarr
     return float(inside.all()), float(1 - inside.mean())
 
 
+def ttc_first_hit(traj: np.ndarray, ego_size, agents: SceneAgents, horizon: float,
+                  cfg: MetricConfig = MetricConfig()) -> int | None:
+    """The smallest projection step d (0.1 s each, d <= horizon / DT) at which the ego, moved on at its
+    speed and heading for d steps, overlaps an agent (at that agent's time t + d) ahead of its rear
+    quarter while moving (an at-fault time-to-collision); None when there is none."""
+    if not len(agents.length):
+        return None
+    T = len(traj)
+    speed = raw_speed(traj)
+    d = np.arange(0, int(round(horizon / DT)) + 1)                                               # (D,)
+    tf = np.minimum(np.arange(T)[None] + d[:, None], T - 1)                                       # (D, T)
+    reach = speed[None] * d[:, None] * DT
+    px = traj[None, :, 0] + np.cos(traj[None, :, 2]) * reach
+    py = traj[None, :, 1] + np.sin(traj[None, :, 2]) * reach
+    ego_c = box_corners(px, py, np.broadcast_to(traj[None, :, 2], px.shape), ego_size[0], ego_size[1])   # (D, T, 4, 2)
+    acorners = agents.corners()[:, tf]                                                            # (A, D, T, 4, 2)
+    ov = boxes_overlap(ego_c[None], acorners) & agents.present[:, tf] & (speed > cfg.stopped_speed)[None, None]
+    if not ov.any():
+        return None
+    a, dd, tt = np.nonzero(ov)
+    h = traj[tt, 2]
+    rel = agents.xy[a, tf[dd, tt]] - np.stack([px[dd, tt], py[dd, tt]], -1)
+    lon = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
+    hit = lon > -ego_size[0] / 4
+    return int(d[dd[hit]].min()) if hit.any() else None
+
+
 def time_to_collision_ok(traj: np.ndarray, ego_size, agents: SceneAgents, horizon: float,
                          cfg: MetricConfig = MetricConfig()) -> float:
     """1 when no at-fault overlap within `horizon` s of constant-speed, constant-heading projection."""
-    if not len(agents.length):
-        return 1.0
-    T = len(traj)
-    speed = raw_speed(traj)
-    steps = np.arange(0, int(round(horizon / DT)) + 1)
-    acorners = agents.corners()
-    for d in steps:
-        t = np.arange(T)
-        tf = np.minimum(t + d, T - 1)
-        px = traj[:, 0] + np.cos(traj[:, 2]) * speed * d * DT
-        py = traj[:, 1] + np.sin(traj[:, 2]) * speed * d * DT
-        ego_c = box_corners(px, py, traj[:, 2], ego_size[0], ego_size[1])                     # (T, 4, 2)
-        ov = boxes_overlap(ego_c[None], acorners[:, tf]) & agents.present[:, tf] & (speed > cfg.stopped_speed)[None]
-        if ov.any():
-            a, tt = np.nonzero(ov)
-            h = traj[tt, 2]
-            rel = agents.xy[a, tf[tt]] - np.stack([px[tt], py[tt]], -1)
-            lon = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
-            if (lon > -ego_size[0] / 4).any():
-                return 0.0
-    return 1.0
+    return 1.0 if ttc_first_hit(traj, ego_size, agents, horizon, cfg) is None else 0.0
 
 
 def comfort_ok(traj: np.ndarray, bounds: ComfortBounds, window: int = 9) -> tuple[float, dict]:
@@ -289,17 +310,44 @@ def agents_window(scenario, frames) -> SceneAgents:
     return agents_on(scenario.tracks, frames)
 
 
+def nearby_agents(traj: np.ndarray, ego_size, agents: SceneAgents, horizon: float) -> np.ndarray:
+    """Indices of the agents that could touch the ego's box, or its constant-velocity projection up to
+    `horizon` s, at any time of the trajectory: the others are farther from every trajectory point
+    at every time than both boxes' half-diagonals plus the ego's reach in `horizon` (a conservative
+    cut: the scores are the same with and without it, computed on fewer agents)."""
+    A = len(agents.length)
+    if not A:
+        return np.zeros(0, dtype=np.int64)
+    reach = float(np.hypot(*ego_size)) / 2 + float(raw_speed(traj).max(initial=0.0)) * horizon + 1.0
+    half = np.hypot(agents.length, agents.width) / 2
+    xy = np.where(agents.present[..., None], agents.xy, np.inf)                                  # (A, T, 2)
+    d2 = ((xy[:, :, None, :] - traj[None, None, :, :2]) ** 2).sum(-1)                              # (A, T, T)
+    dmin = np.sqrt(np.nan_to_num(d2, nan=np.inf, posinf=np.inf).min(axis=(1, 2)))
+    return np.nonzero(dmin <= reach + half)[0]
+
+
+def subset(agents: SceneAgents, idx: np.ndarray) -> SceneAgents:
+    return SceneAgents(agents.xy[idx], agents.heading[idx], agents.length[idx], agents.width[idx], agents.cls[idx], agents.present[idx])
+
+
 def score_trajectory(traj: np.ndarray, ego_size, agents: SceneAgents, drivable: list[np.ndarray], route: np.ndarray,
                      reference_progress: float, style: str, cfg: MetricConfig = MetricConfig()) -> dict:
-    """Every sub-metric, PDMS and SM-PDMS of one trajectory."""
+    """Every sub-metric, PDMS and SM-PDMS of one trajectory (on the agents that can matter:
+    `nearby_agents`; collision events name agents by their index in `agents`)."""
+    keep = nearby_agents(traj, ego_size, agents, max([cfg.pdms_ttc_horizon, *cfg.style.ttc_threshold.values()]))
+    agents = subset(agents, keep)
     nc, events = no_collision(traj, ego_size, agents, cfg)
+    for ev in events:
+        ev["agent"] = int(keep[ev["agent"]])
     dac, off = drivable_area_compliance(traj, ego_size, drivable)
-    ttc = time_to_collision_ok(traj, ego_size, agents, cfg.pdms_ttc_horizon, cfg)
+    hit = ttc_first_hit(traj, ego_size, agents, max(cfg.pdms_ttc_horizon, *cfg.style.ttc_threshold.values()), cfg)
+    ttc_within = lambda h: 1.0 if hit is None or hit > int(round(h / DT)) else 0.0   # noqa: E731
+    ttc = ttc_within(cfg.pdms_ttc_horizon)
     c, _ = comfort_ok(traj, cfg.comfort, cfg.savgol_window)
     prog = route_progress(traj, route)
     ep = ego_progress(prog, reference_progress, cfg.min_progress)
     sc = cfg.style
-    ttc_s = time_to_collision_ok(traj, ego_size, agents, sc.ttc_threshold[style], cfg)
+    ttc_s = ttc_within(sc.ttc_threshold[style])
     c_s, _ = comfort_ok(traj, cfg.comfort.scaled(sc.comfort_scale[style]), cfg.savgol_window)
     ep_s = ego_progress(prog, reference_progress, cfg.min_progress, sc.progress_scale[style])
     return {"nc": nc, "dac": dac, "ttc": ttc, "comfort": c, "ep": ep, "pdms": pdms(nc, dac, ttc, ep, c),

@@ -517,8 +517,9 @@ def _canonical(o) -> str:
     return json.dumps(o, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
 
 
-def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[str, list], dict]:
-    """Decode and schema-check every message on a known topic; returns {topic: [msg]}, metadata."""
+def _collect(path: Path, sink: _Sink, recover: bool, stats: dict, schema_checked: bool = False) -> tuple[dict[str, list], dict]:
+    """Decode and schema-check every message on a known topic (not with `schema_checked`: see
+    read_log); returns {topic: [msg]}, metadata."""
     metadata: dict[str, dict] = {}
     source = _iter_recover(path, sink, metadata, stats) if recover else _iter_stream(path, sink, metadata)
     by_topic: dict[str, list] = {}
@@ -557,7 +558,7 @@ def _collect(path: Path, sink: _Sink, recover: bool, stats: dict) -> tuple[dict[
                 continue
             sink.error(raw.topic, f"message {e.message}", raw.log_time)
             continue
-        errs = validator(topic.schema).errors(msg)
+        errs = None if schema_checked else validator(topic.schema).errors(msg)
         if errs:
             if recover:
                 dropped += 1
@@ -813,14 +814,14 @@ def _assemble(path: Path, by_topic: dict[str, list], meta: dict, sink: _Sink) ->
     )
 
 
-def _run(path: str | Path, strict: bool, recover: bool) -> tuple[DriveLog | None, _Sink]:
+def _run(path: str | Path, strict: bool, recover: bool, schema_checked: bool = False) -> tuple[DriveLog | None, _Sink]:
     path = Path(path)
     sink = _Sink(path, strict)
     stats: dict = {}
     log = None
     try:
         _check_magic(path, sink)
-        by_topic, meta = _collect(path, sink, recover, stats)
+        by_topic, meta = _collect(path, sink, recover, stats, schema_checked)
         if not sink.has_errors:
             log = _assemble(path, by_topic, meta, sink)
     except _Abort:
@@ -839,9 +840,12 @@ def _run(path: str | Path, strict: bool, recover: bool) -> tuple[DriveLog | None
     return log, sink
 
 
-def read_log(path: str | Path, recover: bool = False) -> DriveLog:
-    """Decode a drive log or raise InputError naming the file and the first problem."""
-    log, sink = _run(path, strict=True, recover=recover)
+def read_log(path: str | Path, recover: bool = False, schema_checked: bool = False) -> DriveLog:
+    """Decode a drive log or raise InputError naming the file and the first problem.
+    `schema_checked`: skip the per-message schema check (two thirds of the time), for a file whose
+    SHA-256 the caller has just verified against a record made after a full read of it (a bank's
+    logs); every other check still runs."""
+    log, sink = _run(path, strict=True, recover=recover, schema_checked=schema_checked)
     if log is None:  # pragma: no cover - strict mode raises before this
         raise InputError(path, "could not be read")
     return log

@@ -1,0 +1,406 @@
+"""The two evaluation tiers on a benchmark bank, sharded, with paired statistics.
+
+One-shot (NAVSIM's pseudo-simulation, the protocol of StyleDrive's SM-PDMS and the paper's Table I):
+one plan from the logged state at each bank instant, tracked for ONE_SHOT_STEPS (4 s) by the
+closed loop's own controller (`closed_loop._track`, each step fed the plan from the current time
+on, no re-planning), scored against the logged, non-reactive agents: NC, DAC, TTC, comfort, EP,
+PDMS, SM-PDMS; EP against the better of the expert's and the IDM baseline's tracked progress over
+the same 4 s. The plan itself is also compared with the expert (ADE / FDE over its horizon).
+
+Closed loop (nuPlan Val14, the paper's Table II): the bank's windows, re-planned at 10 Hz
+(`closed_loop.run_closed_loop`), log-replay or reactive agents.
+
+Work is cut into fixed chunks of `chunk` entries in bank order; a chunk is the planner's batch and
+its noise seed is a function of (seed, chunk) only, so every planner sees the same noise on the same
+scene (common random numbers) and a chunk's numbers do not depend on which process ran it. Under
+`torchrun` the chunks are dealt round-robin to the ranks (torch.distributed: gloo on the CPU, NCCL on
+GPUs), each rank writes its shard's per-scenario rows, and the rows are gathered and merged in bank
+order: the result equals one process's bit for bit (same threads per process).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from toolchain.dataset.features import FeatureConfig, SampleExtractor, from_ego
+from toolchain.errors import InputError
+from toolchain.evaluation.closed_loop import _track, _wrap, initial_steer, run_closed_loop
+from toolchain.evaluation.metrics import MetricConfig, displacement_errors, route_progress, score_trajectory, style_statistics
+from toolchain.evaluation.scenario import Scenario, agents_on, route_polyline, tracks
+from toolchain.evaluation.stats import paired_delta, summary
+from toolchain.logformat.topics import STYLES
+from toolchain.progress import Progress
+
+ONE_SHOT_STEPS = 40                  # 4 s tracked at 10 Hz (NAVSIM)
+TIERS = ("one_shot", "closed_loop")
+# per-scenario scores reported for every planner and every delta (scores x 100; collision_rate in points)
+SCORES = ("pdms", "sm_pdms", "nc", "dac", "ttc", "comfort", "ep", "collision_rate")
+EXTRA = ("ade", "fde", "progress_m", "speed")
+BREAKDOWN = ("pdms", "sm_pdms", "collision_rate")     # the per-kind and per-style tables
+
+
+@dataclass(frozen=True)
+class TierSettings:
+    seed: int = 0
+    chunk: int = 32                 # entries per planner batch (and per unit of sharded work)
+    reactive: bool = False          # closed loop: IDM agents instead of log replay
+    closed_loop_scenarios: int | None = None   # the first N of the bank's windows (None: all)
+
+    def key(self) -> dict:
+        return asdict(self)
+
+
+# ---- sharding -----------------------------------------------------------------------------------
+class Shard:
+    """This process's place in a torchrun job (rank 0 of 1 without one)."""
+
+    def __init__(self, rank: int = 0, world: int = 1, local_world: int = 1):
+        self.rank, self.world, self.local_world = rank, world, local_world
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def owns(self, chunk: int) -> bool:
+        return chunk % self.world == self.rank
+
+    def gather(self, obj):
+        """Every rank's `obj`, in rank order (a list of one without torchrun)."""
+        if self.world == 1:
+            return [obj]
+        import torch.distributed as dist
+
+        out = [None] * self.world
+        dist.all_gather_object(out, obj)
+        return out
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+
+_SHARD: Shard | None = None
+
+
+def shard_from_env() -> Shard:
+    """The torchrun job this process belongs to (WORLD_SIZE / RANK / LOCAL_WORLD_SIZE from torchrun),
+    its process group initialised once (gloo on the CPU, NCCL when CUDA is there); one process
+    otherwise. Intra-op threads: SDDT_THREADS, else under torchrun the usable cores shared among the
+    node's ranks (bit-identical results across process counts need the same threads per process)."""
+    global _SHARD
+    if _SHARD is not None:
+        return _SHARD
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    threads = os.environ.get("SDDT_THREADS")
+    if threads:
+        try:
+            torch.set_num_threads(max(1, int(threads)))
+        except ValueError:
+            raise InputError(None, f"SDDT_THREADS={threads!r} is not a number of threads") from None
+    if world <= 1:
+        _SHARD = Shard()
+        return _SHARD
+    import torch.distributed as dist
+
+    rank = int(os.environ["RANK"])
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if not threads:
+        torch.set_num_threads(max(1, cores // local_world))
+    _SHARD = Shard(rank, world, local_world)
+    return _SHARD
+
+
+def chunk_seed(seed: int, chunk: int) -> int:
+    return int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(chunk)]).generate_state(1)[0])
+
+
+# ---- the bank's scenes as the planner sees them ---------------------------------------------------
+class _Logs:
+    """Per-log tables (sample extractor, tracks) built once per process."""
+
+    def __init__(self, bank, fcfg: FeatureConfig):
+        self.bank, self.fcfg = bank, fcfg
+        self._ex: dict = {}
+        self._tr: dict = {}
+
+    def extractor(self, li: int) -> SampleExtractor:
+        if li not in self._ex:
+            self._ex[li] = SampleExtractor(self.bank.log(li), self.fcfg, li)
+        return self._ex[li]
+
+    def tracks(self, li: int):
+        if li not in self._tr:
+            self._tr[li] = tracks(self.bank.log(li))
+        return self._tr[li]
+
+
+def _check_fits(bank, entries, fcfg: FeatureConfig, tier: str) -> None:
+    first = min((e["frame"] if tier == "one_shot" else e["start"]) for e in entries) if entries else 0
+    if first < fcfg.history:
+        raise InputError(bank.path, f"its {tier} entries start at frame {first}, before the model's {fcfg.history}-frame history")
+
+
+def _batch(samples: list[dict]) -> dict:
+    return {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
+
+
+def _row(m: dict, entry: dict) -> dict:
+    r = {k: float(m[k]) for k in ("pdms", "sm_pdms", "nc", "dac", "ttc", "comfort", "ep", "ttc_style", "comfort_style", "ep_style", "progress_m")}
+    r["collision_rate"] = float(any(ev["at_fault"] for ev in m["collisions"]))
+    r.update(id=entry["id"], kind=entry["kind"], style=entry["style"])
+    return r
+
+
+def track_plan(e0: np.ndarray, plan_w: np.ndarray, wheelbase: float, steps: int = ONE_SHOT_STEPS) -> np.ndarray:
+    """(steps + 1, 3) the ego tracking one plan (map frame, (F, 3)) with no re-planning: at step k
+    the controller is given the plan from its (k+1)-th point on."""
+    ego = e0.copy()
+    steer = initial_steer(e0, wheelbase)
+    out = [ego[:3].copy()]
+    F = len(plan_w)
+    for k in range(steps):
+        ego, steer = _track(ego, plan_w[min(k, F - 1):], wheelbase, steer)
+        out.append(ego[:3].copy())
+    return np.asarray(out)
+
+
+def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
+                 metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "one-shot", shard_dir: Path | None = None) -> dict:
+    """{planner: {"rows": [row per entry, bank order], "plans": (S, F, 2) float32 ego frame}} merged over
+    the shards. `planners` must hold "idm" (the EP reference); it is scored like the others."""
+    from toolchain.evaluation.baselines import IDMPlanner
+
+    entries = bank.one_shot
+    _check_fits(bank, entries, fcfg, "one_shot")
+    planners = dict(planners)
+    planners.setdefault("idm", IDMPlanner())
+    order = ["idm"] + [n for n in planners if n != "idm"]
+    logs = _Logs(bank, fcfg)
+    F = fcfg.future
+    steps = min(ONE_SHOT_STEPS, F)
+    chunks = [list(range(lo, min(lo + settings.chunk, len(entries)))) for lo in range(0, len(entries), settings.chunk)]
+    mine = [c for c in range(len(chunks)) if shard.owns(c)]
+    local: dict = {n: {} for n in order}
+    seconds = {n: 0.0 for n in order}
+    with Progress(sum(len(chunks[c]) for c in mine), label, unit="scene", quiet=quiet or not shard.main) as bar:
+        for c in mine:
+            idx = chunks[c]
+            samples = [logs.extractor(entries[i]["log"]).sample(entries[i]["frame"]) for i in idx]
+            batch = _batch(samples)
+            style = torch.tensor([STYLES.index(entries[i]["style"]) for i in idx])
+            ref_prog: dict = {}
+            for name in order:
+                t0 = time.perf_counter()
+                plans = planners[name].plan(batch, style=style, seed=chunk_seed(settings.seed, c)).numpy()
+                for j, i in enumerate(idx):
+                    e = entries[i]
+                    log = bank.log(e["log"])
+                    f = e["frame"]
+                    e0 = log.ego[f]
+                    pw = from_ego(plans[j, :, :2], e0[:2], float(e0[2]))
+                    plan_w = np.column_stack([pw, _wrap(plans[j, :, 2] + e0[2])])
+                    traj = track_plan(e0, plan_w, log.wheelbase, steps)
+                    frames = np.arange(f, f + steps + 1)
+                    route = route_polyline(log, int(log.t_ns[f]))
+                    expert = log.ego[frames, :3]
+                    if name == "idm":
+                        ref_prog[i] = max(route_progress(expert, route), route_progress(traj, route))
+                    agents = agents_on(logs.tracks(e["log"]), frames)
+                    m = score_trajectory(traj, log.ego_size, agents, log.map.drivable_area, route, ref_prog[i], e["style"], metric_cfg)
+                    row = _row(m, e)
+                    hor = min(F, log.num_frames - 1 - f)
+                    row["ade"], row["fde"] = displacement_errors(np.vstack([e0[:3], plan_w[:hor]]), log.ego[f:f + hor + 1, :3])
+                    row["speed"] = float(style_statistics(traj, agents, log.ego_size)["speed"])
+                    local[name][i] = (row, plans[j, :, :2].astype(np.float32))
+                seconds[name] += time.perf_counter() - t0
+            bar.update(len(idx))
+    return _merge(shard, local, seconds, len(entries), F, shard_dir, "one_shot")
+
+
+def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
+                         metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "closed-loop", shard_dir: Path | None = None) -> dict:
+    """{planner: {"rows": [...]}} over the bank's closed-loop windows (the first
+    `settings.closed_loop_scenarios`), merged over the shards; EP against the better of the expert's
+    and the IDM baseline's progress."""
+    from toolchain.evaluation.baselines import IDMPlanner
+
+    entries = bank.closed_loop[:settings.closed_loop_scenarios] if settings.closed_loop_scenarios else bank.closed_loop
+    _check_fits(bank, entries, fcfg, "closed_loop")
+    planners = dict(planners)
+    planners.setdefault("idm", IDMPlanner())
+    order = ["idm"] + [n for n in planners if n != "idm"]
+    logs = _Logs(bank, fcfg)
+    chunks = [list(range(lo, min(lo + settings.chunk, len(entries)))) for lo in range(0, len(entries), settings.chunk)]
+    mine = [c for c in range(len(chunks)) if shard.owns(c)]
+    local: dict = {n: {} for n in order}
+    seconds = {n: 0.0 for n in order}
+    total = sum(len(chunks[c]) * entries[chunks[c][0]]["steps"] for c in mine) * len(order)
+    with Progress(total, label, unit="scenario-step", quiet=quiet or not shard.main) as bar:
+        for c in mine:
+            scs = [Scenario(bank.log(entries[i]["log"]), entries[i]["id"], entries[i]["start"], entries[i]["steps"],
+                            entries[i]["style"], logs.tracks(entries[i]["log"])) for i in chunks[c]]
+            ref: dict = {}
+            for name in order:
+                t0 = time.perf_counter()
+                roll = run_closed_loop(scs, planners[name], fcfg, reactive=settings.reactive, seed=chunk_seed(settings.seed, c), quiet=True)
+                for i, sc, r in zip(chunks[c], scs, roll):
+                    route = sc.route()
+                    if name == "idm":
+                        ref[i] = max(route_progress(sc.expert, route), route_progress(r.trajectory, route))
+                    m = score_trajectory(r.trajectory, sc.log.ego_size, r.agents, sc.log.map.drivable_area, route, ref[i], sc.style, metric_cfg)
+                    row = _row(m, entries[i])
+                    row["ade"], row["fde"] = displacement_errors(r.trajectory, sc.expert)
+                    row["speed"] = float(style_statistics(r.trajectory, r.agents, sc.log.ego_size)["speed"])
+                    local[name][i] = (row, None)
+                seconds[name] += time.perf_counter() - t0
+                bar.update(len(scs) * entries[chunks[c][0]]["steps"])
+    return _merge(shard, local, seconds, len(entries), None, shard_dir, "closed_loop")
+
+
+def _merge(shard: Shard, local: dict, seconds: dict, n: int, F: int | None, shard_dir: Path | None, tier: str) -> dict:
+    """Every rank's rows gathered and put in bank order; with `shard_dir` (and torchrun) each rank first
+    writes its own rows to SHARD_DIR/<tier>-rank<r>-of-<w>.json."""
+    if shard_dir is not None and shard.world > 1:
+        from toolchain.atomic import write_json
+
+        write_json(Path(shard_dir) / f"{tier}-rank{shard.rank}-of-{shard.world}.json",
+                   {"tier": tier, "rank": shard.rank, "world": shard.world,
+                    "rows": {name: {str(i): v[0] for i, v in sorted(rows.items())} for name, rows in local.items()}})
+    parts = shard.gather((local, seconds))
+    out = {}
+    for name in local:
+        got: dict = {}
+        for p, _ in parts:
+            got.update(p[name])
+        if sorted(got) != list(range(n)):
+            raise RuntimeError(f"the shards returned {len(got)} of {n} rows for {name}")
+        rows = [got[i][0] for i in range(n)]
+        # seconds: planning, tracking and scoring summed over the ranks (process time spent, not wall)
+        out[name] = {"rows": rows, "seconds": float(sum(sec[name] for _, sec in parts))}
+        if F is not None:
+            out[name]["plans"] = np.stack([got[i][1] for i in range(n)])
+    return out
+
+
+# ---- statistics ---------------------------------------------------------------------------------
+def _values(rows: list[dict], key: str) -> np.ndarray:
+    scale = 1.0 if key in EXTRA else 100.0
+    return np.array([scale * r[key] for r in rows], dtype=np.float64)
+
+
+def _r(d: dict) -> dict:
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
+
+
+def tier_report(result: dict, reference: str, entries: list[dict]) -> dict:
+    """Every planner's metrics and every planner's paired delta to `reference`, each as {mean,
+    ci_low, ci_high, half_width, n} (stratified by kind x style), overall, by kind and by style;
+    `resolution`: the PDMS delta's half-width per planner (what the comparison can resolve)."""
+    rows0 = result[reference]["rows"]
+    strata = [f"{r['kind']}|{r['style']}" for r in rows0]
+    by = {"kind": sorted({r["kind"] for r in rows0}), "style": [s for s in STYLES if any(r["style"] == s for r in rows0)]}
+    rep: dict = {"scenarios": len(rows0), "reference": reference, "strata": "kind x style",
+                 "composition": {"by_kind": {k: sum(r["kind"] == k for r in rows0) for k in by["kind"]},
+                                 "by_style": {s: sum(r["style"] == s for r in rows0) for s in by["style"]}},
+                 "planners": {}, "deltas": {}, "resolution": {}}
+    for name, res in result.items():
+        rows = res["rows"]
+        if [r["id"] for r in rows] != [r["id"] for r in rows0]:
+            raise RuntimeError(f"{name}'s rows are not on the reference's scenarios")
+        p = {k: _r(summary(_values(rows, k), strata)) for k in SCORES + EXTRA if all(np.isfinite(r.get(k, np.nan)) for r in rows)}
+        for axis, labels in by.items():
+            p[f"by_{axis}"] = {}
+            for lab in labels:
+                sel = [i for i, r in enumerate(rows) if r[axis] == lab]
+                st = [strata[i] for i in sel]
+                p[f"by_{axis}"][lab] = {k: _r(summary(_values([rows[i] for i in sel], k), st)) for k in BREAKDOWN}
+        rep["planners"][name] = p
+        if name == reference:
+            continue
+        d = {}
+        for k in SCORES + EXTRA:
+            a, b = _values(rows0, k), _values(rows, k)
+            if np.isfinite(a).all() and np.isfinite(b).all():
+                d[k] = _r(paired_delta(a, b, strata))
+        for axis, labels in by.items():
+            d[f"by_{axis}"] = {}
+            for lab in labels:
+                sel = [i for i, r in enumerate(rows) if r[axis] == lab]
+                st = [strata[i] for i in sel]
+                d[f"by_{axis}"][lab] = {k: _r(paired_delta(_values([rows0[i] for i in sel], k), _values([rows[i] for i in sel], k), st))
+                                        for k in BREAKDOWN}
+        rep["deltas"][name] = d
+        rep["resolution"][name] = {"pdms_delta_half_width": d.get("pdms", {}).get("half_width")}
+    return rep
+
+
+def plan_ade(result: dict, a: str, b: str) -> dict:
+    """Per-scene ADE / FDE (m) between two planners' one-shot plans (same scenes, same noise)."""
+    pa, pb = result[a]["plans"].astype(np.float64), result[b]["plans"].astype(np.float64)
+    d = np.linalg.norm(pa - pb, axis=-1)
+    ade, fde = d.mean(1), d[:, -1]
+    q = lambda v: {"median": round(float(np.median(v)), 4), "mean": round(float(v.mean()), 4),   # noqa: E731
+                   "p90": round(float(np.percentile(v, 90)), 4), "n": int(len(v))}
+    return {"ade_m": q(ade), "fde_m": q(fde)}
+
+
+# ---- the reference's cache --------------------------------------------------------------------------
+def cache_key(planner_digest: str, bank_digest: str, tier: str, settings: TierSettings, fcfg: FeatureConfig,
+              planner_cfg: dict, metric_cfg: MetricConfig = MetricConfig()) -> str:
+    """SHA-256 (20 hex) of what a planner's per-scenario results on a tier depend on: the planner's
+    weights, the bank, the tier and its settings, the features, the planner config (sampler, K,
+    guidance, selection), the metrics and the evaluation code."""
+    from toolchain.compile_cache import code_digest
+
+    root = Path(__file__).resolve().parent
+    code = hashlib.sha256(b"".join((root / f).read_bytes() for f in ("tiers.py", "closed_loop.py", "metrics.py", "scenario.py",
+                                                                      "baselines.py", "geometry.py"))).hexdigest()[:12]
+    body = {"planner": planner_digest, "bank": bank_digest, "tier": tier, "settings": settings.key(), "features": fcfg.to_dict(),
+            "planner_cfg": planner_cfg, "metrics": repr(metric_cfg), "code": code, "planner_code": code_digest()}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def cache_path(key: str) -> Path:
+    from toolchain.compile_cache import sddt_cache
+
+    return sddt_cache() / "eval" / key
+
+
+def load_cached(key: str) -> dict | None:
+    """A planner's cached tier result ({"rows", "plans"?}) or None (absent or unreadable: recomputed)."""
+    from toolchain import safetensors_io, strict_json
+
+    d = cache_path(key)
+    try:
+        doc = strict_json.load_file(d / "rows.json")
+        out = {"rows": doc["rows"], "seconds": doc.get("seconds")}
+        if (d / "plans.safetensors").exists():
+            arrays, _ = safetensors_io.load(d / "plans.safetensors", mmap=False)
+            out["plans"] = np.array(arrays["plans"])
+        return out
+    except (InputError, KeyError, TypeError, OSError):
+        return None
+
+
+def store_cached(key: str, res: dict) -> None:
+    from toolchain import safetensors_io
+    from toolchain.atomic import write_json
+
+    d = cache_path(key)
+    d.mkdir(parents=True, exist_ok=True)
+    if "plans" in res:
+        safetensors_io.save(d / "plans.safetensors", {"plans": np.ascontiguousarray(res["plans"], dtype=np.float32)})
+    write_json(d / "rows.json", {"rows": res["rows"], "seconds": res.get("seconds")})
