@@ -18,13 +18,21 @@ from toolchain.cli import main
 from toolchain.errors import InputError
 from toolchain.gate import physical_range
 
+def _iv(mean: float, half: float, n: int = 2000) -> dict:
+    """An interval metric as the evaluation reports it."""
+    return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half, "half_width": half, "n": n}
+
+
 REPORT = {
     "kind": "sdd-validate-report",
     "artifact": {"ddim_steps": 15, "weights_bytes": 500_000},
     "latency": {"target": {"total_ms": 20.0, "stages": {s: {"ms": 2.0} for s in ("input", "encoder", "denoise", "selection")}},
                 "host": {"deployable": {"total": {"p50": 12.0}}}},
-    "fidelity": {"open_loop": {"ade_m": {"median": 0.5}, "fde_m": {"median": 1.2}},
-                 "closed_loop": {"delta": {"pdms": 1.5, "collision_rate": 0.0}, "deployable": {"pdms": 50.0}},
+    "fidelity": {"open_loop": {"ade_m": {"median": 0.5}, "fde_m": {"median": 1.2}, "ade_to_student_m": {"median": 0.05}},
+                 "one_shot": {"deltas": {"deployable": {"pdms": _iv(-0.1, 0.3), "collision_rate": _iv(0.0, 0.4)}},
+                              "planners": {"deployable": {"pdms": _iv(80.0, 1.0)}}},
+                 "closed_loop": {"deltas": {"deployable": {"pdms": _iv(0.2, 0.6), "collision_rate": _iv(0.0, 0.5)}},
+                                 "planners": {"deployable": {"pdms": _iv(50.0, 2.0)}}},
                  "style_ordering_holds": True},
 }
 ONE_GATE = '[[gate]]\nname = "latency.total"\nmetric = "latency.target.total_ms"\nmax = 93.0\n'
@@ -74,6 +82,7 @@ def _minus_one():
         s["ms"] = -1
     r["fidelity"]["open_loop"]["ade_m"]["median"] = -1
     r["fidelity"]["open_loop"]["fde_m"]["median"] = -1
+    r["fidelity"]["open_loop"]["ade_to_student_m"]["median"] = -1
     r["artifact"]["weights_bytes"] = -1
     return r
 
@@ -87,17 +96,17 @@ def _dup_key():
 REPORT_CASES = {
     "all-minus-one": (lambda: _minus_one(), "physical range"),
     "latency-minus-one": (lambda: report_with(latency__target__total_ms=-1.0), "physical range"),
-    "ade-minus-one": (lambda: report_with(fidelity__open_loop__ade_m__median=-1), "physical range"),
+    "ade-minus-one": (lambda: report_with(fidelity__open_loop__ade_to_student_m__median=-1), "physical range"),
     "bytes-minus-one": (lambda: report_with(artifact__weights_bytes=-1), "physical range"),
-    "pdms-delta-150": (lambda: report_with(fidelity__closed_loop__delta__pdms=150.0), "physical range"),
-    "collision-delta-2": (lambda: report_with(fidelity__closed_loop__delta__collision_rate=2.0), "physical range"),
+    "pdms-delta-150": (lambda: report_with(fidelity__one_shot__deltas__deployable__pdms=_iv(150.0, 1.0)), "physical range"),
+    "collision-delta-200": (lambda: report_with(fidelity__closed_loop__deltas__deployable__collision_rate=_iv(200.0, 1.0)), "physical range"),
     "style-ordering-1": (lambda: report_with(fidelity__style_ordering_holds=1), "not true or false"),
     "bool-for-number": (lambda: report_with(artifact__ddim_steps=True), "boolean"),
     "string-metric": (lambda: report_with(latency__target__total_ms="20"), "not a number"),
     "duplicate-key": (_dup_key, "appears twice"),
     "401-digits": (lambda: report_with(artifact__weights_bytes=int("9" * 401)), "int64"),
     "nested-100000": (lambda: '{"kind": "sdd-validate-report", "x": ' + "[" * 100_000 + "]" * 100_000 + "}", "nested"),
-    "nan": (lambda: report_with(fidelity__open_loop__ade_m__median=float("nan")), "not a finite number"),
+    "nan": (lambda: report_with(fidelity__open_loop__ade_to_student_m__median=float("nan")), "not a finite number"),
     "not-a-report": (lambda: {"kind": "something-else"}, "not a `sddt validate` report"),
 }
 
@@ -246,7 +255,7 @@ def test_outputs_that_would_replace_inputs_are_refused(tmp_path, capsys, case):
 def test_a_good_report_passes_the_default_gates_and_a_real_failure_is_exit_1(tmp_path, capsys):
     rep = put(tmp_path / "r.json", REPORT)
     code, out, err = run(capsys, "gate", "--report", rep, "--out", tmp_path / "g")
-    assert code == 0 and "PASS (12 of 12)" in out, (out, err)
+    assert code == 0 and "PASS (13 of 13)" in out, (out, err)
     code, _, _ = run(capsys, "gate", "--report", rep, "--write-baseline", tmp_path / "base.json")
     assert code == 0 and json.loads((tmp_path / "base.json").read_text()) == REPORT
     slow = put(tmp_path / "slow.json", report_with(latency__target__total_ms=100.0, fidelity__style_ordering_holds=False))
@@ -263,7 +272,7 @@ def test_missing_metrics_still_fail_closed(tmp_path, capsys):
     del r["fidelity"]["closed_loop"]
     rep = put(tmp_path / "r.json", r)
     code, out, _ = run(capsys, "gate", "--report", rep, "--out", tmp_path / "g")
-    assert code == 1 and "fidelity.pdms_delta" in out and "fidelity.collision_rate_delta" in out
+    assert code == 1 and "fidelity.closed_loop_pdms_delta" in out and "fidelity.collision_rate_delta" in out
 
 
 @pytest.mark.parametrize("metric,expected", [

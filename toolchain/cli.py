@@ -294,9 +294,12 @@ def cmd_profile_calibrate(args) -> int:
 def cmd_validate(args) -> int:
     from toolchain.validate import validate
 
+    tiers = tuple(t for t, off in (("one_shot", args.no_one_shot), ("closed_loop", args.no_closed_loop)) if not off)
     r = validate(args.artifact, args.teacher, args.data, args.profile, args.out, student_path=args.student, scenes=args.scenes,
-                 runs=args.runs, closed_loop=not args.no_closed_loop, per_log=args.per_log, duration=args.duration,
+                 runs=args.runs, bank=args.bank, tiers=tiers, closed_loop_scenarios=args.scenarios, chunk=args.chunk,
                  quiet=args.quiet, seed=args.seed, host_profile=args.host_profile)
+    if r is None:                  # a torchrun rank other than 0: its shard is in rank 0's report
+        return EXIT_OK
     t = r["latency"]["target"]
     ol = r["fidelity"]["open_loop"]
     _emit(args, r, f"validated {args.artifact} in {r['wall_s']} s: ADE to the teacher {ol['ade_m']['median']} m (median of "
@@ -928,9 +931,14 @@ def _add_validate(sub) -> None:
     v.add_argument("--out", type=Path, required=True, help="output directory")
     v.add_argument("--scenes", type=_positive(int), default=32, help="val scenes for the open-loop fidelity (default 32)")
     v.add_argument("--runs", type=_positive(int), default=20, help="timed planning calls per model on the host (default 20)")
-    v.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop evaluation (its gates then fail closed)")
-    v.add_argument("--per-log", type=_positive(int), default=2, help="closed-loop scenarios per test log (default 2)")
-    v.add_argument("--duration", type=_positive(float), default=15.0, help="closed-loop scenario length in s (default 15)")
+    v.add_argument("--bank", type=Path, default=None,
+                   help="the held-out benchmark bank (sddt data bench) the fidelity tiers run on: one-shot and closed loop, the "
+                        "deployable against the teacher with paired 95 %% intervals (the teacher's results cached by its digest, "
+                        "the bank's and the settings); without it the tiers do not run and their gates fail closed")
+    v.add_argument("--no-one-shot", action="store_true", help="skip the one-shot tier (its gates then fail closed)")
+    v.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop tier (its gates then fail closed)")
+    v.add_argument("--scenarios", type=_positive(int), default=None, help="the first N of the bank's closed-loop windows (default all)")
+    v.add_argument("--chunk", type=_positive(int), default=32, help="scenes per planner batch and per unit of sharded work (default 32)")
     v.add_argument("--seed", type=int, default=0)
     common(v)
     v.set_defaults(func=cmd_validate)

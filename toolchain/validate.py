@@ -126,9 +126,33 @@ def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
     return out
 
 
-def _check_splits(data_dir: Path, closed_loop: bool, features: dict | None = None) -> None:
-    """Validate needs val scenes (open loop) and, for the closed loop, test logs, cut with the
-    artifact's feature settings: refused before any work."""
+def _check_held_out(bank, data_dir: Path) -> None:
+    """A bank that shares a log with the dataset (any split) is not held out: refused."""
+    from toolchain.dataset.loader import read_manifest
+
+    shared = bank.log_hashes() & {s.get("sha256") for s in read_manifest(data_dir)["sources"]}
+    if shared:
+        raise InputError(bank.path, f"shares {len(shared)} log(s) with the dataset {data_dir}: a benchmark bank must be held out "
+                                    "from training (build it from another seed)")
+
+
+def _teacher_digest(path: Path) -> str:
+    """SHA-256 over the teacher checkpoint's files (what its cached evaluation results are keyed by)."""
+    import hashlib
+
+    from toolchain.atomic import sha256_file
+    from toolchain.checkpoint import resolve
+
+    d = resolve(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in Path(d).iterdir() if p.is_file()):
+        h.update(f.name.encode() + sha256_file(f).encode())
+    return h.hexdigest()
+
+
+def _check_splits(data_dir: Path, features: dict | None = None) -> None:
+    """Validate needs val scenes (open loop, the style sweep), cut with the artifact's feature
+    settings: refused before any work."""
     from toolchain.dataset.loader import read_manifest
     from toolchain.evaluation.evaluate import check_features
 
@@ -139,15 +163,17 @@ def _check_splits(data_dir: Path, closed_loop: bool, features: dict | None = Non
         check_features(data_dir, dm["config"]["features"], {"deployable": SimpleNamespace(features=features)})
     if dm["splits"]["val"]["samples"] == 0:
         raise InputError(data_dir, "the val split is empty: validate needs val scenes for the open-loop fidelity")
-    if closed_loop and not any(s.get("split") == "test" for s in dm["sources"]):
-        raise InputError(data_dir, "the test split has no logs: the closed loop needs them (or --no-closed-loop)")
 
 
 def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, out: Path, student_path: Path | None = None,
-             scenes: int = 32, runs: int = 20, closed_loop: bool = True, per_log: int = 2, duration: float = 15.0,
-             quiet: bool = False, seed: int = 0, host_profile: str | Path | None = None, engine: str = "auto") -> dict:
+             scenes: int = 32, runs: int = 20, bank: Path | None = None, tiers: tuple = ("one_shot", "closed_loop"),
+             closed_loop_scenarios: int | None = None, chunk: int = 32, quiet: bool = False, seed: int = 0,
+             host_profile: str | Path | None = None, engine: str = "auto") -> dict | None:
     """engine: how the deployable plans for fidelity (auto: its compiled CPU runtime on the CPU,
-    built once per artifact and host and cached, else eager; eager: the reference)."""
+    built once per artifact and host and cached, else eager; eager: the reference). `bank`: the
+    benchmark bank the fidelity tiers run on (`tiers`; without a bank, none: their gates fail
+    closed). Under torchrun the tiers are sharded across the ranks; rank 0 does the rest and writes
+    the report (other ranks return None)."""
     from quant.artifact import artifact_dataset, cpu_runtime, default_planner, load_artifact, planner_config
     from quant.calibrate import ade_fde, plan_scenes
     from teacher.train import load_model
@@ -161,7 +187,12 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         load_host_profile(host_profile)                # so is a missing or damaged --host-profile
     out_dir_or_absent(out, "the report")             # every input checked before the work (minutes of it)
     if data_dir is not None:
-        _check_splits(data_dir, closed_loop)
+        _check_splits(data_dir)
+    bk = None
+    if bank is not None and tiers:
+        from toolchain.evaluation.bank import load_bank
+
+        bk = load_bank(bank)
     if student_path is not None:
         load_model(student_path, kinds=("sdd-student",))
     deploy, manifest = load_artifact(artifact, int8_kernel="int", fp16="emulate")
@@ -171,7 +202,9 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         raise InputError(teacher_path, "the teacher's normalisation statistics differ from the artifact's: not its teacher")
     if data_dir is None:                               # the dataset the artifact records, verified by its content hash
         data_dir = artifact_dataset(artifact, manifest)
-    _check_splits(data_dir, closed_loop, manifest["features"])
+    _check_splits(data_dir, manifest["features"])
+    if bk is not None:
+        _check_held_out(bk, data_dir)
     schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
     # K, sampler, guidance and selection: the manifest's planner section (K is the programs' static shape)
     pcfg = planner_config(manifest, Path(artifact) / "manifest.json")
@@ -189,41 +222,29 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         dplanner = default_planner(deploy, manifest, engine="aoti", runtime=rt)
     else:
         dplanner = default_planner(deploy, manifest, engine=engine)
+    fidelity: dict = {"engine": engine}
+    figures: list = []
+    out = Path(out)
+    if bk is not None:
+        from toolchain.evaluation.tiers import shard_from_env
+
+        shard = shard_from_env()
+        fidelity.update(_tiers(bk, teacher, teacher_path, dplanner, student_path, schedule, pcfg, manifest, tiers, closed_loop_scenarios,
+                               chunk, seed, shard, quiet, out, figures))
+        if not shard.main:
+            return None
     tplans = plan_scenes(teacher, schedule, pcfg, val, idx, 16, seed)
     dplans = plan_scenes(dplanner, schedule, pcfg, val, idx, 16, seed)
     ade, fde = ade_fde(dplans, tplans)
     styles = style_sweep(dplanner, schedule, pcfg, val, idx, seed)
-    fidelity = {"engine": engine,
-                "open_loop": {"scenes": int(len(idx)), "split": "val", "teacher_sampler": f"DDIM-{len(deploy.timesteps)}",
-                              "candidates": K, "guidance": pcfg.guidance.mode, "selection": pcfg.selection.mode,
-                              "ade_m": _summ(ade), "fde_m": _summ(fde)},
-                "style_sweep": styles,
-                # the deployable's planned speed follows the style command on the same scenes (same noise):
-                # aggressive > normal > conservative, both paired differences' intervals above 0
-                "style_ordering_holds": styles["ordered"]}
-    out = Path(out)
-    figures = _open_loop_figures(out, val, idx, tplans, dplans, ade, fde)
-    kept: dict = {}
-    if closed_loop:
-        from toolchain.evaluation.baselines import SDDPlannerAdapter
-        from toolchain.evaluation.evaluate import evaluate
-
-        res = evaluate({"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)),
-                        "deployable": SDDPlannerAdapter(dplanner)},
-                       data_dir, "test", mode="closed", duration=duration, per_log=per_log, seed=seed, quiet=quiet,
-                       rollout_sink=lambda name, roll, rows: kept.__setitem__(name, (roll, rows)))
-        figures += _closed_loop_figure(out, kept)
-        t, d = res["planners"]["teacher"]["overall"], res["planners"]["deployable"]["overall"]
-        keys = ("pdms", "nc", "dac", "ttc", "comfort", "ep", "sm_pdms", "collision_rate", "speed")
-        by_style = res["planners"]["deployable"]["by_style"]
-        speeds = {s: by_style.get(s, {}).get("speed") for s in ("aggressive", "normal", "conservative")}
-        fidelity["closed_loop"] = {"scenarios": res["scenarios"], "teacher": {k: t.get(k) for k in keys},
-                                   "deployable": {k: d.get(k) for k in keys},
-                                   "delta": {k: (None if t.get(k) is None or d.get(k) is None else round(d[k] - t[k], 4)) for k in keys},
-                                   "deployable_speed_by_style": speeds}
-        ok = all(v is not None for v in speeds.values())
-        # by the logs' own styles (different scenes per style: confounded by what the scenes hold; reported, not gated)
-        fidelity["closed_loop"]["speed_order_by_log_style"] = bool(ok and speeds["aggressive"] > speeds["normal"] > speeds["conservative"])
+    fidelity.update({"open_loop": dict(fidelity.get("open_loop", {}), scenes=int(len(idx)), split="val",
+                                       teacher_sampler=f"DDIM-{len(deploy.timesteps)}", candidates=K, guidance=pcfg.guidance.mode,
+                                       selection=pcfg.selection.mode, ade_m=_summ(ade), fde_m=_summ(fde)),
+                     "style_sweep": styles,
+                     # the deployable's planned speed follows the style command on the same scenes (same noise):
+                     # aggressive > normal > conservative, both paired differences' intervals above 0
+                     "style_ordering_holds": styles["ordered"]})
+    figures[:0] = _open_loop_figures(out, val, idx, tplans, dplans, ade, fde)
     # latency
     host = validate_host_profile(host_profile, out)     # --host-profile, else calibrated into OUT/host.toml
     batch = val.gather(idx[:1])
@@ -257,6 +278,65 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     with atomic_file(out / "report.md", "w") as f:
         f.write(report_markdown(report) + "\n")
     return report
+
+
+def _tiers(bank, teacher, teacher_path, dplanner, student_path, schedule, pcfg, manifest, tiers, closed_loop_scenarios, chunk, seed,
+           shard, quiet, out: Path, figures: list) -> dict:
+    """The bank's tiers for the teacher (reference, cached by its digest, the bank and the settings)
+    and the deployable (and the FP32 student's one-shot plans, for the ADE to it): the fidelity
+    report's `one_shot`, `closed_loop` and `open_loop.ade_to_student_m`."""
+    from teacher.train import load_model
+    from toolchain.dataset.features import FeatureConfig
+    from toolchain.evaluation.bank_eval import report_tier
+    from toolchain.evaluation.baselines import IDMPlanner, SDDPlannerAdapter
+    from toolchain.evaluation.tiers import (TierSettings, cache_key, load_cached, one_shot_plans, plan_ade, run_closed_loop_tier,
+                                            run_one_shot, store_cached)
+    from toolchain.planning.planner import Planner
+
+    fcfg = FeatureConfig(**manifest["features"])
+    settings = TierSettings(seed=seed, chunk=chunk, closed_loop_scenarios=closed_loop_scenarios)
+    tdig = _teacher_digest(teacher_path)
+    pc = {"timesteps": [int(t) for t in dplanner.make_sampler().timesteps], "cfg": repr(pcfg)}
+    res_all: dict = {}
+    outp: dict = {"bank": {"path": str(bank.path), "digest": bank.digest}, "tier_settings": settings.key()}
+    for tier in tiers:
+        key = cache_key(tdig, bank.digest, tier, settings, fcfg, pc)
+        ref = load_cached(key)
+        planners = {"deployable": SDDPlannerAdapter(dplanner)}
+        if ref is None:
+            planners = {"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)), **planners}
+        planners["idm"] = IDMPlanner()
+        if tier == "one_shot":
+            res = run_one_shot(bank, planners, fcfg, settings, shard, quiet=quiet)
+        else:
+            res = run_closed_loop_tier(bank, planners, fcfg, settings, shard, quiet=quiet,
+                                       worst_of=None if ref is not None else ("teacher", "deployable"))
+        worst = res.pop("worst", None)
+        if ref is None:
+            if shard.main:
+                store_cached(key, res["teacher"])
+        else:
+            res["teacher"] = dict(ref, cached=True)
+        res = {"teacher": res["teacher"], "deployable": res["deployable"], "idm": res["idm"]}
+        if not shard.main:
+            continue
+        rep = report_tier(tier, bank, res, "teacher", settings)
+        rep["teacher_cache"] = {"key": key, "hit": ref is not None}
+        outp[tier] = rep
+        res_all[tier] = res
+        if tier == "closed_loop" and worst is not None:
+            figures.extend(_closed_loop_figure(out, {n: ([worst["rollouts"][n]], [worst["rows"][n]]) for n in ("teacher", "deployable")}))
+    if "one_shot" in tiers and student_path is not None:
+        student, _ = load_model(student_path, kinds=("sdd-student",))
+        splans = one_shot_plans(bank, SDDPlannerAdapter(Planner(student, schedule, pcfg)), fcfg, settings, shard, quiet=quiet)
+        if shard.main:
+            d = plan_ade({"deployable": res_all["one_shot"]["deployable"], "student": {"plans": splans}}, "deployable", "student")
+            outp["open_loop"] = {"ade_to_student_m": d["ade_m"], "fde_to_student_m": d["fde_m"], "student_scenes": "bank one-shot"}
+    if shard.main:
+        for tier in tiers:
+            rows = {n: r["rows"] for n, r in res_all[tier].items()}
+            write_json(out / f"{tier}_rows.json", {"bank": bank.digest, "rows": rows})
+    return outp
 
 
 WORST_CASES = 3
@@ -305,14 +385,18 @@ def report_markdown(r: dict) -> str:
              f"{r['artifact']['weights_bytes']} B) against teacher `{r['teacher']}`.", "",
              f"Open loop, {ol['scenes']} val scenes, same noise: ADE median {ol['ade_m']['median']} m (p90 {ol['ade_m']['p90']}), "
              f"FDE median {ol['fde_m']['median']} m.", ""]
-    if "closed_loop" in f:
-        cl = f["closed_loop"]
-        lines += [f"Closed loop, {cl['scenarios']} test scenarios:", "", "| | " + " | ".join(cl["teacher"]) + " |",
-                  "|---|" + "---:|" * len(cl["teacher"])]
-        for who in ("teacher", "deployable", "delta"):
-            lines.append(f"| {who} | " + " | ".join("" if v is None else f"{v:.4g}" for v in cl[who].values()) + " |")
-        lines += ["", f"Closed-loop mean speed by the logs' own styles (different scenes per style, not gated): "
-                      f"{cl['deployable_speed_by_style']}", ""]
+    if f.get("one_shot") or f.get("closed_loop"):
+        from toolchain.evaluation.bank_eval import markdown as bank_markdown
+
+        rep = {"bank": f["bank"], "reference": "teacher", "settings": f.get("tier_settings", {})}
+        rep.update({t: f[t] for t in ("one_shot", "closed_loop") if t in f})
+        lines += [bank_markdown(rep).replace("## ", "### "), ""]
+        ol2 = f.get("open_loop", {})
+        if "ade_to_student_m" in ol2:
+            lines += [f"Deployable against the FP32 student on the bank's one-shot scenes (same noise): ADE median "
+                      f"{ol2['ade_to_student_m']['median']} m (p90 {ol2['ade_to_student_m']['p90']}, n {ol2['ade_to_student_m']['n']}).", ""]
+    else:
+        lines += ["No benchmark bank was given: the one-shot and closed-loop fidelity tiers did not run (their gates fail closed).", ""]
     sw = f.get("style_sweep")
     if sw:
         lines += [f"Style command on the same {sw['scenes']} val scenes, same noise (mean planned speed, m/s): "

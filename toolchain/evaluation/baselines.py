@@ -37,8 +37,13 @@ class LogReplayPlanner:
         return batch["ego_future"].double().clone()
 
 
+MAX_LANE_GAP = 15.0   # m: the farthest a route lane may start from the previous one's end and still be chained
+
+
 def _route_path(lanes: np.ndarray, attr: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Chain the on-route lane pieces (ego frame) from the one nearest the ego, extended straight."""
+    """Chain the on-route lane pieces (ego frame) from the one nearest the ego, each to the unused
+    piece starting nearest its end (within MAX_LANE_GAP, ahead of it, the same way; the gap is
+    bridged straight), extended straight."""
     on = np.nonzero(valid & (attr[:, 1] > 0.5))[0]
     cand = on if len(on) else np.nonzero(valid)[0]
     if not len(cand):
@@ -50,12 +55,22 @@ def _route_path(lanes: np.ndarray, attr: np.ndarray, valid: np.ndarray) -> np.nd
     chain = [cand[first]]
     used = {cand[first]}
     for _ in range(len(cand)):
-        end = lanes[chain[-1], -1, :2]
-        nxt = [c for c in cand if c not in used and np.linalg.norm(lanes[c, 0, :2] - end) < 2.0]
-        if not nxt:
+        last = lanes[chain[-1]]
+        end, end_dir = last[-1, :2], last[-1, 2:4]
+        best, best_gap = None, MAX_LANE_GAP
+        for c in cand:
+            if c in used:
+                continue
+            start = lanes[c, 0, :2]
+            gap = float(np.linalg.norm(start - end))
+            # the next piece starts near the end (the map need not make them touch: a roundabout's
+            # entry may begin metres after the approach ends), not behind it, heading the same way
+            if gap < best_gap and float((start - end) @ end_dir) > -1.0 and float(lanes[c, 0, 2:4] @ end_dir) > 0.0:
+                best, best_gap = c, gap
+        if best is None:
             break
-        chain.append(nxt[0])
-        used.add(nxt[0])
+        chain.append(best)
+        used.add(best)
     path = np.concatenate([lanes[c, :, :2] for c in chain])
     keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-6])
     path = path[keep]

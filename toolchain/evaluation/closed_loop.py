@@ -137,8 +137,9 @@ def initial_steer(ego: np.ndarray, wheelbase: float) -> float:
 def _track(ego: np.ndarray, plan_w: np.ndarray, wheelbase: float, delta_prev: float) -> tuple[np.ndarray, float]:
     """One 0.1-s step of the bicycle model tracking a plan (world frame): (new ego row, steering).
 
-    Speed: least-squares fit s(t) = v0 t + a t^2 / 2 of the plan's arclength over its first second
-    (robust to waypoint noise), command a + 1.0 (v0 - v). Steering: pure pursuit to the plan point
+    Speed: least-squares fit s(t) = c + v0 t + a t^2 / 2 of the plan's own arclength (from its first
+    point) over its first second (robust to waypoint noise, and to a first point off to the side,
+    which a fit anchored at the ego read as a hard brake), command a + 1.0 (v0 - v). Steering: pure pursuit to the plan point
     max(4 m, 0.8 v) ahead along the plan. Actuators: acceleration in [-8, 3] m/s^2 changing at most
     MAX_JERK, steering within +-MAX_STEER changing at most MAX_STEER_RATE."""
     x, y, h, v, a_prev = float(ego[0]), float(ego[1]), float(ego[2]), float(ego[3]), float(ego[5])
@@ -147,8 +148,14 @@ def _track(ego: np.ndarray, plan_w: np.ndarray, wheelbase: float, delta_prev: fl
     arc = np.cumsum(seg)
     n = min(FIT_HORIZON, len(arc))
     t = np.arange(1, n + 1) * DT
-    A = np.column_stack([t, 0.5 * t * t])
-    (v0, a_fit), *_ = np.linalg.lstsq(A, arc[:n], rcond=None)
+    if n >= 3:
+        # the plan's own arclength from its first point, with an intercept: where that point lies
+        # relative to the ego (to the side, or a little ahead or behind) is not a speed
+        A = np.column_stack([np.ones(n), t, 0.5 * t * t])
+        (_, v0, a_fit), *_ = np.linalg.lstsq(A, arc[:n] - arc[0], rcond=None)
+    else:
+        A = np.column_stack([t, 0.5 * t * t])
+        (v0, a_fit), *_ = np.linalg.lstsq(A, arc[:n], rcond=None)
     a_cmd = float(np.clip(a_fit + 1.0 * (v0 - v), -8.0, 3.0))
     a_cmd = float(np.clip(a_cmd, a_prev - MAX_JERK * DT, a_prev + MAX_JERK * DT))
     # steering: pure pursuit to the point `ld` ahead along the plan

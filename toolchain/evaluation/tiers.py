@@ -230,11 +230,39 @@ def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettin
     return _merge(shard, local, seconds, len(entries), F, shard_dir, "one_shot")
 
 
+def one_shot_plans(bank, planner, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(), quiet: bool = False,
+                   label: str = "one-shot plans") -> np.ndarray:
+    """(S, F, 2) float32 one planner's one-shot plans (ego frame) with the tier's chunks and noise, not
+    tracked or scored (what an ADE between two planners needs), merged over the shards."""
+    entries = bank.one_shot
+    _check_fits(bank, entries, fcfg, "one_shot")
+    logs = _Logs(bank, fcfg)
+    chunks = [list(range(lo, min(lo + settings.chunk, len(entries)))) for lo in range(0, len(entries), settings.chunk)]
+    mine = [c for c in range(len(chunks)) if shard.owns(c)]
+    local = {}
+    with Progress(sum(len(chunks[c]) for c in mine), label, unit="scene", quiet=quiet or not shard.main) as bar:
+        for c in mine:
+            idx = chunks[c]
+            batch = _batch([logs.extractor(entries[i]["log"]).sample(entries[i]["frame"]) for i in idx])
+            style = torch.tensor([STYLES.index(entries[i]["style"]) for i in idx])
+            plans = planner.plan(batch, style=style, seed=chunk_seed(settings.seed, c)).numpy()
+            for j, i in enumerate(idx):
+                local[i] = plans[j, :, :2].astype(np.float32)
+            bar.update(len(idx))
+    got: dict = {}
+    for part in shard.gather(local):
+        got.update(part)
+    return np.stack([got[i] for i in range(len(entries))])
+
+
 def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
-                         metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "closed-loop", shard_dir: Path | None = None) -> dict:
+                         metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "closed-loop", shard_dir: Path | None = None,
+                         worst_of: tuple[str, str] | None = None) -> dict:
     """{planner: {"rows": [...]}} over the bank's closed-loop windows (the first
     `settings.closed_loop_scenarios`), merged over the shards; EP against the better of the expert's
-    and the IDM baseline's progress."""
+    and the IDM baseline's progress. `worst_of` (reference, planner): also keep the two rollouts of
+    the scenario where the planner's PDMS falls farthest below the reference's, as
+    result["worst"] = {"drop", "rollouts": {name: Rollout}, "rows": {name: row}} (for a figure)."""
     from toolchain.evaluation.baselines import IDMPlanner
 
     entries = bank.closed_loop[:settings.closed_loop_scenarios] if settings.closed_loop_scenarios else bank.closed_loop
@@ -248,6 +276,8 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
     local: dict = {n: {} for n in order}
     seconds = {n: 0.0 for n in order}
     total = sum(len(chunks[c]) * entries[chunks[c][0]]["steps"] for c in mine) * len(order)
+    kept: dict = {}
+    worst = None
     with Progress(total, label, unit="scenario-step", quiet=quiet or not shard.main) as bar:
         for c in mine:
             scs = [Scenario(bank.log(entries[i]["log"]), entries[i]["id"], entries[i]["start"], entries[i]["steps"],
@@ -266,8 +296,23 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
                     row["speed"] = float(style_statistics(r.trajectory, r.agents, sc.log.ego_size)["speed"])
                     local[name][i] = (row, None)
                 seconds[name] += time.perf_counter() - t0
+                if worst_of and name in worst_of:
+                    kept[name] = roll
                 bar.update(len(scs) * entries[chunks[c][0]]["steps"])
-    return _merge(shard, local, seconds, len(entries), None, shard_dir, "closed_loop")
+            if worst_of and all(n in kept for n in worst_of):
+                a, b = worst_of
+                drops = [local[b][i][0]["pdms"] - local[a][i][0]["pdms"] for i in chunks[c]]
+                j = int(np.argmin(drops))
+                if worst is None or drops[j] < worst["drop"]:
+                    i = chunks[c][j]
+                    worst = {"drop": drops[j], "index": i, "rollouts": {n: kept[n][j] for n in worst_of},
+                             "rows": {n: local[n][i][0] for n in worst_of}}
+            kept.clear()
+    out = _merge(shard, local, seconds, len(entries), None, shard_dir, "closed_loop")
+    if worst_of:
+        cands = [w for w in shard.gather(worst) if w is not None]
+        out["worst"] = min(cands, key=lambda w: (w["drop"], w["index"])) if cands else None
+    return out
 
 
 def _merge(shard: Shard, local: dict, seconds: dict, n: int, F: int | None, shard_dir: Path | None, tier: str) -> dict:

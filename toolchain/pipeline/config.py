@@ -16,7 +16,7 @@ from pathlib import Path
 from toolchain.errors import InputError
 
 PRESETS = ("smoke", "default", "paper")
-STAGES = ("data", "teacher", "distill", "quantize", "export", "viz", "validate", "gate")
+STAGES = ("data", "teacher", "distill", "quantize", "export", "viz", "bench", "validate", "gate")
 
 
 def _items(d: dict | None) -> tuple:
@@ -95,14 +95,28 @@ class VizStage:
 
 
 @dataclass(frozen=True)
+class BenchStage:
+    """`sddt data bench`: the held-out benchmark bank validate's fidelity tiers run on (its own seed;
+    the data stage's seed is refused)."""
+    preset: str = "default"           # the bank preset: smoke, default (2,016 one-shot / 300 closed-loop), paper
+    seed: int = 20261299
+    logs: int = 0                     # 0: the preset's
+    closed_loop: int = -1             # closed-loop windows listed; -1: the preset's
+    workers: int = 2
+
+    RUNTIME = ("workers",)
+
+
+@dataclass(frozen=True)
 class ValidateStage:
-    """`sddt validate`: fidelity against the teacher and per-stage latency."""
+    """`sddt validate`: fidelity against the teacher on the bank's tiers and per-stage latency."""
     profile: str = "orin-agx-64gb-maxn"
     scenes: int = 32
     runs: int = 20
-    closed_loop: bool = True
-    per_log: int = 2
-    duration: float = 15.0
+    one_shot: bool = True             # the one-shot tier (every one-shot scene of the bank)
+    closed_loop: bool = True          # the closed-loop tier
+    closed_loop_scenarios: int = 0    # the first N of the bank's closed-loop windows; 0: all
+    chunk: int = 32                   # scenes per planner batch (part of the results' identity)
     student: bool = True              # also measure and predict the FP32 student on the host
     seed: int = 0
     # the host profile the host latency is priced with: a .toml path or `host` (the user's `sddt
@@ -126,7 +140,7 @@ class GateStage:
 
 
 STAGE_CLASSES = {"data": DataStage, "teacher": TeacherStage, "distill": DistillStage, "quantize": QuantizeStage,
-                 "export": ExportStage, "viz": VizStage, "validate": ValidateStage, "gate": GateStage}
+                 "export": ExportStage, "viz": VizStage, "bench": BenchStage, "validate": ValidateStage, "gate": GateStage}
 NESTED = {"teacher": ("model", "train"), "distill": ("student", "train", "distill"), "quantize": ("quantize",)}
 
 
@@ -148,6 +162,7 @@ class PipelineConfig:
     quantize: QuantizeStage = field(default_factory=QuantizeStage)
     export: ExportStage = field(default_factory=ExportStage)
     viz: VizStage = field(default_factory=VizStage)
+    bench: BenchStage = field(default_factory=BenchStage)
     validate: ValidateStage = field(default_factory=ValidateStage)
     gate: GateStage = field(default_factory=GateStage)
     sources: tuple = ()               # where it was read from (preset, files)

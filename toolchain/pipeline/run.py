@@ -55,9 +55,10 @@ from toolchain.gitrev import git_commit
 from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
 
 # bump a stage's version when its code changes what it writes: old cache entries then rerun
-STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "validate": 2, "gate": 1}
+STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "bench": 1, "validate": 3, "gate": 1}
 UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "quantize": ("data", "distill"),
-            "export": ("quantize",), "viz": ("data", "teacher", "distill", "export"), "validate": ("data", "teacher", "distill", "export"), "gate": ("validate",)}
+            "export": ("quantize",), "viz": ("data", "teacher", "distill", "export"), "bench": (), "validate": ("data", "teacher", "distill", "export", "bench"),
+            "gate": ("validate",)}
 
 
 class InternalStageError(Exception):
@@ -324,6 +325,37 @@ class VizStage(Stage):
                 "styles_mean_speed": {k: v["mean_speed"] for k, v in s["styles"].items()}}
 
 
+class BenchStage(Stage):
+    name = "bench"
+
+    def _config(self):
+        from dataclasses import replace
+
+        from toolchain.evaluation.bank import BANK_PRESETS
+
+        c = self.cfg
+        if c.preset not in BANK_PRESETS:
+            raise InputError(self.run.where, f"[bench] unknown preset {c.preset!r} (choose from {', '.join(BANK_PRESETS)})")
+        over = {"seed": c.seed, **({"logs": c.logs} if c.logs else {}), **({"closed_loop": c.closed_loop} if c.closed_loop >= 0 else {})}
+        try:
+            cfg = replace(BANK_PRESETS[c.preset], **over)
+        except (TypeError, ValueError) as e:
+            raise InputError(self.run.where, f"[bench] {e}") from None
+        if cfg.seed == self.run.cfg.data.seed:
+            raise InputError(self.run.where, f"[bench] seed {cfg.seed} is the [data] seed: the bank must be held out from training")
+        return cfg
+
+    def resolved(self):
+        return dict(key_dict(self.cfg), bank=self._config().to_dict())
+
+    def execute(self, quiet):
+        from toolchain.evaluation.bank import build_bank
+
+        doc = build_bank(self._config(), self.out / "bank", workers=self.cfg.workers, quiet=quiet,
+                         forbidden_seeds=(self.run.cfg.data.seed,))
+        return {"digest": doc["digest"], "one_shot": len(doc["one_shot"]), "closed_loop": len(doc["closed_loop"])}
+
+
 class ValidateStage(Stage):
     name = "validate"
 
@@ -353,16 +385,17 @@ class ValidateStage(Stage):
         from toolchain.validate import validate
 
         c = self.cfg
+        tiers = tuple(t for t, on in (("one_shot", c.one_shot), ("closed_loop", c.closed_loop)) if on)
         r = validate(self.path("export"), self.path("teacher", "model"), self.path("data", "dataset"), c.profile, self.out,
                      student_path=self.path("distill", "model") if c.student else None, scenes=c.scenes, runs=c.runs,
-                     closed_loop=c.closed_loop, per_log=c.per_log, duration=c.duration, quiet=quiet, seed=c.seed,
-                     host_profile=self.host_profile())
+                     bank=self.path("bench", "bank"), tiers=tiers, closed_loop_scenarios=c.closed_loop_scenarios or None,
+                     chunk=c.chunk, quiet=quiet, seed=c.seed, host_profile=self.host_profile())
         t = r["latency"]["target"] or {}
         out = {"ade_to_teacher_median_m": r["fidelity"]["open_loop"]["ade_m"]["median"],
                f"predicted_total_ms[{c.profile}]": t.get("total_ms")}
-        cl = r["fidelity"].get("closed_loop")
-        if cl:
-            out.update(pdms=cl["deployable"]["pdms"], pdms_delta=cl["delta"]["pdms"])
+        for tier in tiers:
+            d = r["fidelity"][tier]["deltas"]["deployable"]["pdms"]
+            out[f"{tier}_pdms_delta"] = f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}] (n {d['n']})"
         return out
 
 
@@ -393,7 +426,7 @@ class GateStage(Stage):
         return {"passed": obj["passed"], "failed": obj["failed"], "gates": len(obj["gates"])}
 
 
-STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, VizStage, ValidateStage,
+STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, VizStage, BenchStage, ValidateStage,
                                    GateStage)}
 
 

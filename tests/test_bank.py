@@ -1,0 +1,245 @@
+"""The benchmark bank and the evaluation tiers on it: the bank's identity and its checks, the labels,
+the one-shot and closed-loop tiers (determinism, common random numbers, paired intervals), the
+2-process torchrun shard equal to one process, the metrics' speed-ups equal to the plain
+computation, and the evaluation on maps it did not generate (lateral plans, gapped route lanes)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from toolchain.errors import InputError
+from toolchain.evaluation.bank import BANK_PRESETS, KINDS, build_bank, load_bank
+from toolchain.evaluation.baselines import ConstantVelocityPlanner, IDMPlanner, LogReplayPlanner, _route_path
+from toolchain.evaluation.closed_loop import _track
+from toolchain.evaluation.tiers import TierSettings, run_closed_loop_tier, run_one_shot, tier_report
+
+SMOKE = replace(BANK_PRESETS["smoke"], seed=4321)
+
+
+@pytest.fixture(scope="module")
+def bank_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bank") / "bank"
+    build_bank(SMOKE, out, workers=2, quiet=True)
+    return out
+
+
+def _sddt(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "toolchain.cli", *map(str, args)], capture_output=True, text=True, timeout=900, env=env)
+
+
+def test_the_bank_is_labelled_balanced_and_content_addressed(bank_dir):
+    bank = load_bank(bank_dir)
+    doc = bank.doc
+    assert len(doc["logs"]) == SMOKE.logs and len(bank.one_shot) == SMOKE.logs * SMOKE.one_shot_per_log
+    assert len(bank.closed_loop) == SMOKE.closed_loop
+    for e in bank.one_shot + bank.closed_loop:
+        assert e["kind"] == e["tags"][0] and set(e["tags"]) <= set(KINDS)
+        assert e["tags"] == [k for k in KINDS if k in e["tags"]]           # priority order
+    styles = [e["style"] for e in bank.one_shot]
+    assert styles.count("aggressive") == styles.count("normal") == styles.count("conservative")
+    # the same config and seed give the same bank (digest), another seed another
+    again = build_bank(SMOKE, bank_dir.parent / "again", workers=1, quiet=True)
+    assert again["digest"] == bank.digest
+    other = build_bank(replace(SMOKE, seed=4322), bank_dir.parent / "other", workers=1, quiet=True)
+    assert other["digest"] != bank.digest
+
+
+def test_a_damaged_bank_is_refused_with_one_line(bank_dir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(bank_dir, bad)
+    doc = json.loads((bad / "bank.json").read_text())
+    doc["one_shot"][0]["kind"] = "cyclist" if doc["one_shot"][0]["kind"] != "cyclist" else "queue"
+    (bad / "bank.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="does not match its digest"):
+        load_bank(bad)
+    r = _sddt("evaluate", "--bank", bad, "--planners", "cv", "--quiet")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "bank.json" in r.stderr and "Traceback" not in r.stderr
+    shutil.copy(bank_dir / "bank.json", bad / "bank.json")
+    log = sorted((bad / "logs").glob("*.mcap"))[0]
+    with open(log, "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(InputError, match="SHA-256"):
+        load_bank(bad)
+    r = _sddt("data", "bench", "--preset", "smoke", "--seed", "20261214", "--out", tmp_path / "held")
+    assert r.returncode == 2 and "held out" in r.stderr and not (tmp_path / "held").exists()
+
+
+def test_one_shot_tier_is_deterministic_and_paired(bank_dir):
+    bank = load_bank(bank_dir)
+    from toolchain.dataset.features import FeatureConfig
+
+    fcfg = FeatureConfig()
+    planners = {"cv": ConstantVelocityPlanner(), "cv again": ConstantVelocityPlanner(), "replay": LogReplayPlanner()}
+    a = run_one_shot(bank, planners, fcfg, TierSettings(chunk=5), quiet=True)
+    b = run_one_shot(bank, planners, fcfg, TierSettings(chunk=5), quiet=True)
+    assert a["cv"]["rows"] == b["cv"]["rows"]
+    assert a["cv"]["plans"].shape == (len(bank.one_shot), fcfg.future, 2)
+    rep = tier_report(a, "cv", bank.one_shot)
+    assert rep["scenarios"] == len(bank.one_shot)
+    same = rep["deltas"]["cv again"]["pdms"]
+    assert same["mean"] == same["ci_low"] == same["ci_high"] == 0.0 and same["n"] == len(bank.one_shot)
+    # the logged future never collides and ends where the expert went (ADE 0)
+    replay = rep["planners"]["replay"]
+    assert replay["collision_rate"]["mean"] == 0.0 and replay["ade"]["mean"] < 1e-3
+    for k in ("mean", "ci_low", "ci_high", "half_width", "n"):
+        assert k in rep["deltas"]["replay"]["pdms"]
+    assert set(rep["deltas"]["replay"]["by_kind"]) == set(rep["composition"]["by_kind"])
+
+
+def test_closed_loop_tier_scores_every_window(bank_dir):
+    from toolchain.dataset.features import FeatureConfig
+
+    bank = load_bank(bank_dir)
+    res = run_closed_loop_tier(bank, {"replay": LogReplayPlanner()}, FeatureConfig(), TierSettings(chunk=4), quiet=True)
+    assert [r["id"] for r in res["replay"]["rows"]] == [e["id"] for e in bank.closed_loop]
+    assert all(r["collision_rate"] == 0.0 and r["ade"] < 1e-6 for r in res["replay"]["rows"])
+    assert set(res) == {"replay", "idm"}
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_two_torchrun_processes_equal_one_bit_for_bit(bank_dir, smoke_run, tmp_path):
+    out_dir, _, _ = smoke_run
+    common = ["evaluate", "--bank", str(bank_dir), "--model", str(out_dir / "model"), "--planners", "sdd,idm", "--chunk", "4",
+              "--steps", "3", "--candidates", "4", "--quiet"]
+    r1 = _sddt(*common, "--out", tmp_path / "one")
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    r2 = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+                         "--master_port", str(_port()), "-m", "toolchain.cli", *common, "--out", str(tmp_path / "two")],
+                        capture_output=True, text=True, timeout=900)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    a, b = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("one", "two"))
+    assert b["world_size"] == 2 and (tmp_path / "two" / "shards" / "one_shot-rank1-of-2.json").exists()
+    for tier in ("one_shot", "closed_loop"):
+        assert a[tier]["per_scenario"] == b[tier]["per_scenario"]
+        assert a[tier]["deltas"] == b[tier]["deltas"] and a[tier]["planners"] == b[tier]["planners"]
+    shard = json.loads((tmp_path / "two" / "shards" / "one_shot-rank1-of-2.json").read_text())
+    n1 = len(next(iter(shard["rows"].values())))
+    assert 0 < n1 < len(a["one_shot"]["per_scenario"]["idm"])
+
+
+# ---- the metrics' shortcuts are exact -----------------------------------------------------------------
+def test_agent_cut_and_vectorised_ttc_equal_the_plain_computation(bank_dir):
+    from toolchain.evaluation.metrics import MetricConfig, no_collision, score_trajectory
+    from toolchain.evaluation.scenario import agents_on, route_polyline, tracks
+
+    bank = load_bank(bank_dir)
+    rng = np.random.default_rng(0)
+    cfg = MetricConfig()
+    hits = 0
+    for e in bank.one_shot:
+        log = bank.log(e["log"])
+        f = e["frame"]
+        frames = np.arange(f, f + 41)
+        ag = agents_on(tracks(log), frames)
+        exp = log.ego[frames, :3].copy()
+        for gain in (1.0, 1.5):
+            traj = exp.copy()
+            traj[1:, :2] = exp[0, :2] + np.cumsum(np.diff(exp[:, :2], axis=0) * gain, 0)
+            traj[:, 1] += rng.normal(0, 0.6) * np.linspace(0, 1, 41)
+            m = score_trajectory(traj, log.ego_size, ag, log.map.drivable_area, route_polyline(log, int(log.t_ns[f])), 30.0, e["style"], cfg)
+            nc, _ = no_collision(traj, log.ego_size, ag, cfg)
+            assert m["nc"] == nc
+            for h, key in ((cfg.pdms_ttc_horizon, "ttc"), (cfg.style.ttc_threshold[e["style"]], "ttc_style")):
+                assert m[key] == _ttc_plain(traj, log.ego_size, ag, h, cfg)
+            hits += m["ttc"] == 0
+    assert hits > 0        # the check saw time-to-collision violations, not only clean runs
+
+
+def _ttc_plain(traj, ego_size, agents, horizon, cfg):
+    """The step-by-step time-to-collision check (the definition the vectorised one must equal)."""
+    from toolchain.evaluation.geometry import box_corners, boxes_overlap
+    from toolchain.evaluation.metrics import DT, raw_speed
+
+    if not len(agents.length):
+        return 1.0
+    T = len(traj)
+    speed = raw_speed(traj)
+    ac = agents.corners()
+    for d in range(int(round(horizon / DT)) + 1):
+        tf = np.minimum(np.arange(T) + d, T - 1)
+        px = traj[:, 0] + np.cos(traj[:, 2]) * speed * d * DT
+        py = traj[:, 1] + np.sin(traj[:, 2]) * speed * d * DT
+        ov = boxes_overlap(box_corners(px, py, traj[:, 2], *ego_size)[None], ac[:, tf]) & agents.present[:, tf] & (speed > cfg.stopped_speed)[None]
+        if ov.any():
+            a, tt = np.nonzero(ov)
+            h = traj[tt, 2]
+            rel = agents.xy[a, tf[tt]] - np.stack([px[tt], py[tt]], -1)
+            if ((rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)) > -ego_size[0] / 4).any():
+                return 0.0
+    return 1.0
+
+
+def test_savgol_edges_equal_a_polynomial_fit():
+    from toolchain.evaluation.metrics import DT, savgol
+
+    x = np.cumsum(np.random.default_rng(1).normal(size=41))
+    t = np.arange(9) * DT
+    for deriv in (0, 1, 2):
+        out = savgol(x, deriv)
+        for seg, idx, sl in ((x[:9], np.arange(4), slice(0, 4)), (x[-9:], np.arange(5, 9), slice(37, 41))):
+            p = np.polynomial.polynomial.Polynomial.fit(t, seg, 2)
+            np.testing.assert_allclose(out[sl], (p.deriv(deriv) if deriv else p)(t[idx]), atol=1e-9)
+
+
+# ---- maps and plans the evaluation did not generate ---------------------------------------------------
+def test_a_plan_whose_first_waypoint_lies_to_the_side_keeps_the_speed():
+    """A highway plan at the expert's 20.9 m/s whose waypoints sit 3 m to the side: the tracker used
+    to read the lateral jump as progress and fit about -21 m/s^2, locking the car at 0 m/s."""
+    ego = np.array([0.0, 0.0, 0.0, 20.9, 0.0, 0.0, 0.0, 0.0])
+    t = np.arange(1, 51) * 0.1
+    steer = 0.0
+    for _ in range(30):
+        plan = np.column_stack([ego[0] + 20.9 * t, np.full(50, 3.0), np.zeros(50)])
+        ego, steer = _track(ego, plan, 2.9, steer)
+        assert abs(ego[5]) < 1.0                    # no braking spike
+    assert abs(ego[3] - 20.9) < 0.2 and abs(ego[1] - 3.0) < 0.5
+
+
+def _lane(points, on_route=True):
+    pts = np.asarray(points, dtype=np.float64)
+    d = np.diff(pts, axis=0)
+    d = np.vstack([d, d[-1:]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    lane = np.zeros((len(pts), 8))
+    lane[:, :2], lane[:, 2:4] = pts, d
+    return lane
+
+
+def test_idm_chains_route_lanes_across_a_gap():
+    """A roundabout entry that starts 5.6 m after the approach ends (the format does not require
+    lanes to touch): the IDM path must follow it, not run straight on into the island."""
+    P = 20
+    approach = _lane(np.column_stack([np.linspace(-10, 20, P), np.zeros(P)]))
+    ang = np.linspace(-np.pi / 2, 0.3, P)
+    entry = _lane(np.column_stack([25.6 + 15 * np.cos(ang), 15 + 15 * np.sin(ang)]))     # starts at (25.6, 0)
+    lanes = np.stack([approach, entry])
+    attr = np.zeros((2, 6))
+    attr[:, 1] = 1.0
+    path = _route_path(lanes, attr, np.array([True, True]))
+    assert np.min(np.linalg.norm(path - entry[-1, :2], axis=1)) < 1e-6      # the entry's end is on the path
+    # and the IDM plan follows it: after 5 s at 10 m/s it has turned left of the straight line
+    F = 50
+    s = {"lanes": lanes.astype(np.float32)[None].repeat(1, 0), "lanes_attr": attr[None], "lanes_valid": np.array([[True, True]]),
+         "ego_hist": np.zeros((1, 21, 7)), "ego_future": np.zeros((1, F, 3)), "speed_limit": np.array([10.0]),
+         "agents": np.zeros((1, 1, 21, 8)), "agents_valid": np.zeros((1, 1), bool), "lights": np.zeros((1, 1, 6)),
+         "lights_valid": np.zeros((1, 1), bool)}
+    s["ego_hist"][0, -1, 4] = 10.0
+    plan = IDMPlanner().plan({k: torch.from_numpy(np.asarray(v)) for k, v in s.items()})[0].numpy()
+    assert plan[-1, 1] > 5.0
