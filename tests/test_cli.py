@@ -165,7 +165,7 @@ def test_quantize_export_then_plan_and_evaluate_the_deployable(smoke_run, datase
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.mcap").exists()
     bad = sddt("export", "--quantized", tmp_path, "--out", tmp_path / "y", check=False)
     assert bad.returncode == 2 and "not a quantized model" in bad.stderr
-    # validate (open loop only) and gate: the closed-loop gates fail closed; a latency-only gate file passes
+    # validate (no bank: no tiers) and gate: the tier gates fail closed; a latency-only gate file passes
     sddt("export", "--quantized", q, "--out", art, "--quiet")
     val = tmp_path / "val"
     r = json.loads(sddt("validate", "--artifact", art, "--teacher", out_dir / "model", "--data", dataset_dir, "--out", val,
@@ -173,9 +173,9 @@ def test_quantize_export_then_plan_and_evaluate_the_deployable(smoke_run, datase
     assert set(r["latency"]["target"]["stages"]) == {"input", "encoder", "denoise", "selection"}
     assert {"orin-agx-64gb-maxn", "orin-nano-8gb"} <= set(r["latency"]["targets"]) and (val / "report.md").exists()
     g = sddt("gate", "--report", val / "report.json", "--out", tmp_path / "g1", check=False)
-    assert g.returncode == 1 and "fidelity.pdms_delta" in g.stdout
+    assert g.returncode == 1 and "fidelity.closed_loop_pdms_delta" in g.stdout
     junit = (tmp_path / "g1" / "junit.xml").read_text()
-    assert 'name="fidelity.pdms_delta"' in junit and "<failure" in junit
+    assert 'name="fidelity.closed_loop_pdms_delta"' in junit and "<failure" in junit
     lat = tmp_path / "lat.toml"
     lat.write_text('[[gate]]\nname = "latency.total"\nmetric = "latency.target.total_ms"\nmax = 93.0\n'
                    '[[regression]]\nmetric = "latency.target.total_ms"\nbetter = "lower"\ntolerance = 0.1\n')

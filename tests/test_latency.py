@@ -239,8 +239,13 @@ def test_junit_parses_as_junit(tmp_path):
 def test_the_default_gates_file_parses():
     g = load_gates()
     names = {x["name"] for x in g["gate"]}
-    assert {"latency.total", "latency.denoise", "fidelity.ade_to_teacher", "fidelity.style_ordering", "artifact.weights_bytes"} <= names
+    assert {"latency.total", "latency.denoise", "fidelity.one_shot_pdms_delta", "fidelity.closed_loop_pdms_delta",
+            "fidelity.collision_rate_delta", "fidelity.ade_to_student", "fidelity.style_ordering", "artifact.weights_bytes"} <= names
     assert any(x["metric"] == "latency.target.total_ms" and x["max"] == 93.0 for x in g["gate"])
+    # the release bounds (issue 18): not loosened to what today's model reaches
+    bound = {x["name"]: x.get("min", x.get("max")) for x in g["gate"]}
+    assert bound["fidelity.one_shot_pdms_delta"] == -0.5 and bound["fidelity.closed_loop_pdms_delta"] == -1.0
+    assert bound["fidelity.collision_rate_delta"] == 1.0 and bound["fidelity.ade_to_student"] == 0.1
 
 
 HOST_TOML = GPU_TOML.replace('device = "gpu"', 'device = "cpu"').replace(

@@ -88,11 +88,14 @@ report_scenes = 0
 calib_scenes = 4
 sensitivity = false
 report_scenes = 2
+[bench]
+preset = "smoke"
 [validate]
 closed_loop = false
 student = false
 scenes = 2
 runs = 2
+workers = 2
 [gate]
 gates = "{gates}"
 """
@@ -138,6 +141,12 @@ def test_smoke_pipeline_caches_resumes_and_gates(tmp_path):
         assert (run / p).is_file(), p
     report_md = (run / "reports/report.md").read_text()
     assert "![" in report_md and "(figures/open_loop_worst_1.png)" in report_md      # the report embeds its renders
+    # the one-shot tier ran sharded over 2 torchrun processes ([validate] workers = 2) on the smoke bank
+    fid = json.loads((run / "reports/report.json").read_text())["fidelity"]
+    bank = json.loads((run / "stages/bench/out/bank/bank.json").read_text())
+    assert fid["one_shot"]["scenarios"] == len(bank["one_shot"]) and fid["bank"]["digest"] == bank["digest"]
+    assert set(fid["one_shot"]["deltas"]["deployable"]["pdms"]) == {"mean", "ci_low", "ci_high", "half_width", "n"}
+    assert "closed_loop" not in fid
     viz_rec = json.loads((run / "stages/viz/stage.json").read_text())["numbers"]
     assert viz_rec["calls"] > 0 and set(viz_rec["styles_mean_speed"]) == {"aggressive", "normal", "conservative"}
     for n in STAGES:
@@ -176,7 +185,7 @@ def test_smoke_pipeline_caches_resumes_and_gates(tmp_path):
     cfg.write_text(TEST_CONFIG.format(gates=gates).replace("\nscenes = 2\n", "\nscenes = 3\n"))
     s4 = json.loads(sddt("pipeline", "--config", cfg, "--out", run, "--json").stdout)
     assert _statuses(s4) == {"data": "cached", "teacher": "cached", "distill": "cached", "quantize": "cached", "export": "cached",
-                             "viz": "cached", "validate": "run", "gate": "run"}
+                             "viz": "cached", "bench": "cached", "validate": "run", "gate": "run"}
     assert json.loads((run / "reports/report.json").read_text())["fidelity"]["open_loop"]["scenes"] == 3
     # a gate that fails: exit 1, the JUnit file names it; only the gate stage reran
     gates.write_text(PASSING_GATES + '[[gate]]\nname = "fidelity.ade_to_teacher"\nmetric = "fidelity.open_loop.ade_m.median"\nmax = 0.0\n')

@@ -76,8 +76,9 @@ def test_the_smoke_pipeline_in_another_directory_gives_the_same_manifest_digest(
     import json
 
     r = subprocess.run([sys.executable, "-m", "toolchain.cli", "pipeline", "--preset", "smoke", "--out", str(tmp_path / "elsewhere"),
-                        "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
-    assert r.returncode in (0, 1), r.stderr          # 1: the smoke model fails the default gates, by design
+                        "--until", "export", "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "elsewhere/stages/validate").exists()        # --until export stopped there
     a = json.loads((after_make_run / "runs/default/deployable/manifest.json").read_text())
     b = json.loads((tmp_path / "elsewhere/deployable/manifest.json").read_text())
     assert a["manifest_sha256"] == b["manifest_sha256"]

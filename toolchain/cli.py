@@ -357,7 +357,7 @@ def cmd_pipeline(args) -> int:
                     baseline=str(args.baseline) if args.baseline else None)
     try:
         s = pipe.run(only=args.only, start=getattr(args, "from"), force=args.force, quiet=quiet,
-                     progress=lambda line: print(line, file=sys.stderr, flush=True))
+                     progress=lambda line: print(line, file=sys.stderr, flush=True), until=args.until)
     except InternalStageError as e:
         print(f"sddt: internal error: {e}", file=sys.stderr)
         return EXIT_INTERNAL
@@ -956,6 +956,7 @@ def _add_validate(sub) -> None:
     pp.add_argument("--out", type=Path, default=None, help="the run directory (default runs/PRESET)")
     pp.add_argument("--from", dest="from", default=None, metavar="STAGE", help="rerun STAGE and every stage after it")
     pp.add_argument("--only", default=None, metavar="STAGE", help="run only STAGE (its inputs must be complete)")
+    pp.add_argument("--until", default=None, metavar="STAGE", help="stop after STAGE (e.g. export: the deployable, no validation)")
     pp.add_argument("--force", action="store_true", help="rerun every stage, cached or not")
     common(pp)
     pp.set_defaults(func=cmd_pipeline)

@@ -330,6 +330,8 @@ def load_bank(path: str | Path, verify: bool = True) -> Bank:
     InputError naming the file and the problem otherwise."""
     path = Path(path)
     f = path / BANK_FILE if path.is_dir() else path
+    if path.is_dir() and not f.is_file():
+        raise InputError(path, f"is not a benchmark bank (no {BANK_FILE}); build one with `sddt data bench --out DIR`")
     root = f.parent
     doc = strict_json.load_file(f)
     if not isinstance(doc, dict) or doc.get("kind") != BANK_KIND:

@@ -386,10 +386,13 @@ class ValidateStage(Stage):
 
         c = self.cfg
         tiers = tuple(t for t, on in (("one_shot", c.one_shot), ("closed_loop", c.closed_loop)) if on)
-        r = validate(self.path("export"), self.path("teacher", "model"), self.path("data", "dataset"), c.profile, self.out,
-                     student_path=self.path("distill", "model") if c.student else None, scenes=c.scenes, runs=c.runs,
-                     bank=self.path("bench", "bank"), tiers=tiers, closed_loop_scenarios=c.closed_loop_scenarios or None,
-                     chunk=c.chunk, quiet=quiet, seed=c.seed, host_profile=self.host_profile())
+        if c.workers > 1 and tiers:
+            r = self._sharded(tiers, quiet)
+        else:
+            r = validate(self.path("export"), self.path("teacher", "model"), self.path("data", "dataset"), c.profile, self.out,
+                         student_path=self.path("distill", "model") if c.student else None, scenes=c.scenes, runs=c.runs,
+                         bank=self.path("bench", "bank"), tiers=tiers, closed_loop_scenarios=c.closed_loop_scenarios or None,
+                         chunk=c.chunk, quiet=quiet, seed=c.seed, host_profile=self.host_profile())
         t = r["latency"]["target"] or {}
         out = {"ade_to_teacher_median_m": r["fidelity"]["open_loop"]["ade_m"]["median"],
                f"predicted_total_ms[{c.profile}]": t.get("total_ms")}
@@ -397,6 +400,40 @@ class ValidateStage(Stage):
             d = r["fidelity"][tier]["deltas"]["deployable"]["pdms"]
             out[f"{tier}_pdms_delta"] = f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}] (n {d['n']})"
         return out
+
+
+    def _sharded(self, tiers: tuple, quiet: bool) -> dict:
+        """`sddt validate` under torchrun with [validate] workers processes (gloo; the tiers sharded,
+        rank 0 doing the rest and writing the report), its progress on this stderr."""
+        import socket
+        import subprocess
+        import sys
+
+        from toolchain import strict_json
+
+        c = self.cfg
+        with socket.socket() as so:
+            so.bind(("127.0.0.1", 0))
+            port = so.getsockname()[1]
+        argv = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(c.workers), "--master_addr", "127.0.0.1",
+                "--master_port", str(port), "-m", "toolchain.cli", "validate", "--artifact", str(self.path("export")),
+                "--teacher", str(self.path("teacher", "model")), "--data", str(self.path("data", "dataset")), "--profile", c.profile,
+                "--out", str(self.out), "--scenes", str(c.scenes), "--runs", str(c.runs), "--bank", str(self.path("bench", "bank")),
+                "--chunk", str(c.chunk), "--seed", str(c.seed), "--host-profile", str(self.host_profile())]
+        argv += ["--student", str(self.path("distill", "model"))] if c.student else []
+        argv += ["--scenarios", str(c.closed_loop_scenarios)] if c.closed_loop_scenarios else []
+        argv += [f for t, f in (("one_shot", "--no-one-shot"), ("closed_loop", "--no-closed-loop")) if t not in tiers]
+        argv += ["--quiet"] if quiet else []
+        env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+        p = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=None if not quiet else subprocess.PIPE, text=True, env=env)
+        if p.returncode == 2:
+            tail = (p.stderr or "").strip().splitlines()[-1:] if quiet else []
+            raise InputError(self.run.where, "validate refused its input: " + (tail[0].removeprefix("sddt: error: ") if tail else "see the line above"))
+        if p.returncode != 0:
+            tail = (p.stderr or "").strip().splitlines()[-1:] if quiet else []
+            raise RuntimeError(f"sddt validate under torchrun ({c.workers} processes) exited {p.returncode}"
+                               + (f": {tail[0]}" if tail else ""))
+        return strict_json.load_file(self.out / "report.json")
 
 
 class GateStage(Stage):
@@ -469,8 +506,9 @@ class Pipeline:
         return rec
 
     def run(self, only: str | None = None, start: str | None = None, force: bool = False, quiet: bool = False,
-            progress=print) -> dict:
-        for s in (only, start):
+            progress=print, until: str | None = None) -> dict:
+        """`until`: stop after that stage (the ones after it are neither run nor checked)."""
+        for s in (only, start, until):
             if s is not None and s not in STAGES:
                 raise InputError(None, f"unknown stage {s!r} (the stages are {', '.join(STAGES)})")
         if only is not None:         # refuse before anything is written into the run directory
@@ -485,6 +523,8 @@ class Pipeline:
         rows = []
         first_forced = STAGES.index(start) if start else (0 if force else len(STAGES))
         for i, name in enumerate(STAGES):
+            if until is not None and i > STAGES.index(until):
+                break
             st = self.stages[name]
             missing = [u for u in UPSTREAM[name] if u not in digests]
             key = self.key(name, digests) if not missing else None
