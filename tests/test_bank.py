@@ -243,3 +243,39 @@ def test_idm_chains_route_lanes_across_a_gap():
     s["ego_hist"][0, -1, 4] = 10.0
     plan = IDMPlanner().plan({k: torch.from_numpy(np.asarray(v)) for k, v in s.items()})[0].numpy()
     assert plan[-1, 1] > 5.0
+
+
+def test_validate_caches_the_teachers_results_and_a_self_comparison_passes(bank_dir, smoke_run, tmp_path, monkeypatch):
+    """The teacher's tier results are cached by (its files, the bank, the settings, ...): a second
+    validate of a deployable against the same teacher reads them (and gets the same numbers); the
+    teacher compared with itself has every delta exactly 0, so the PDMS gates pass, not inconclusive."""
+    from teacher.train import load_model
+    from toolchain.diffusion.samplers import SamplerSpec
+    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+    from toolchain.evaluation.stats import resolve
+    from toolchain.evaluation.tiers import Shard
+    from toolchain.planning.planner import Planner, PlannerConfig
+    from toolchain.validate import _tiers
+
+    monkeypatch.setenv("SDDT_CACHE", str(tmp_path / "cache"))
+    out_dir, _, _ = smoke_run
+    teacher, meta = load_model(out_dir / "model")
+    schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
+    pcfg = PlannerConfig(sampler=SamplerSpec("ddim", 3), num_candidates=4)
+    bank = load_bank(bank_dir)
+    manifest = {"features": meta["features"]}
+
+    def once():
+        figs: list = []
+        return _tiers(bank, teacher, out_dir / "model", Planner(teacher, schedule, pcfg), None, schedule, pcfg, manifest,
+                      ("one_shot",), None, 8, 0, Shard(), True, tmp_path / "out", figs)
+
+    a = once()
+    b = once()
+    assert not a["one_shot"]["teacher_cache"]["hit"] and b["one_shot"]["teacher_cache"]["hit"]
+    assert list((tmp_path / "cache" / "eval").iterdir())
+    for tier in ("one_shot",):               # the closed loop's cache is the same code path
+        assert a[tier]["planners"]["teacher"] == b[tier]["planners"]["teacher"]
+        d = b[tier]["deltas"]["deployable"]["pdms"]
+        assert d["mean"] == d["ci_low"] == d["ci_high"] == 0.0
+        assert resolve(d, min=-0.5)["verdict"] == "pass"

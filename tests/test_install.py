@@ -98,6 +98,7 @@ calib_scenes = 4
 sensitivity = false
 report_scenes = 2
 [validate]
+one_shot = false
 closed_loop = false
 student = false
 scenes = 2
@@ -118,9 +119,9 @@ def test_installed_pipeline_with_a_profile_runs_from_another_directory(installed
     run = work / "run"
     r = _sddt(installed, "pipeline", "--preset", "smoke", "--config", cfg, "--profile", "orin-nx-16gb", "--out", run, "--json",
               "--quiet")
-    assert r.returncode in (0, 1), r.stderr                      # 1: the closed-loop gates fail closed (skipped here)
+    assert r.returncode in (0, 1), r.stderr                      # 1: the fidelity tiers' gates fail closed (skipped here)
     s = json.loads(r.stdout)
-    assert all(row["status"] == "run" for row in s["stages"]) and len(s["stages"]) == 8
+    assert all(row["status"] == "run" for row in s["stages"]) and len(s["stages"]) == 9
     report = json.loads((run / "reports" / "report.json").read_text())
     assert report["profile"] == "orin-nx-16gb" and report["latency"]["target"]["name"] == "orin-nx-16gb"
     assert report["latency"]["host_profile"] == str(run / "host" / "host.toml") and (run / "host" / "host.toml").is_file()

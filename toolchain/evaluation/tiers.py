@@ -413,7 +413,11 @@ def cache_key(planner_digest: str, bank_digest: str, tier: str, settings: TierSe
     root = Path(__file__).resolve().parent
     code = hashlib.sha256(b"".join((root / f).read_bytes() for f in ("tiers.py", "closed_loop.py", "metrics.py", "scenario.py",
                                                                       "baselines.py", "geometry.py"))).hexdigest()[:12]
-    body = {"planner": planner_digest, "bank": bank_digest, "tier": tier, "settings": settings.key(), "features": fcfg.to_dict(),
+    st = settings.key()
+    if tier == "one_shot":               # what the one-shot results do not depend on
+        st.pop("closed_loop_scenarios", None)
+        st.pop("reactive", None)
+    body = {"planner": planner_digest, "bank": bank_digest, "tier": tier, "settings": st, "features": fcfg.to_dict(),
             "planner_cfg": planner_cfg, "metrics": repr(metric_cfg), "code": code, "planner_code": code_digest()}
     return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
