@@ -84,7 +84,7 @@ def test_one_shot_tier_is_deterministic_and_paired(bank_dir):
     b = run_one_shot(bank, planners, fcfg, TierSettings(chunk=5), quiet=True)
     assert a["cv"]["rows"] == b["cv"]["rows"]
     assert a["cv"]["plans"].shape == (len(bank.one_shot), fcfg.future, 2)
-    rep = tier_report(a, "cv", bank.one_shot)
+    rep = tier_report(a, "cv")
     assert rep["scenarios"] == len(bank.one_shot)
     same = rep["deltas"]["cv again"]["pdms"]
     assert same["mean"] == same["ci_low"] == same["ci_high"] == 0.0 and same["n"] == len(bank.one_shot)
@@ -279,3 +279,16 @@ def test_validate_caches_the_teachers_results_and_a_self_comparison_passes(bank_
         d = b[tier]["deltas"]["deployable"]["pdms"]
         assert d["mean"] == d["ci_low"] == d["ci_high"] == 0.0
         assert resolve(d, min=-0.5)["verdict"] == "pass"
+
+
+def test_a_closed_loop_subset_spans_scenes_before_windows(bank_dir):
+    from toolchain.evaluation.tiers import closed_loop_entries
+
+    bank = load_bank(bank_dir)
+    doc = dict(bank.doc)
+    # two windows per log, in bank order: the subset takes each log's first window first
+    doc["closed_loop"] = [dict(e, id=f"{e['id']}#{k}") for e in bank.doc["closed_loop"] for k in range(2)]
+    bank.doc = doc
+    sub = closed_loop_entries(bank, len(bank.doc["logs"]))
+    assert len({e["log"] for e in sub}) == len(sub) and sub == sorted(sub, key=bank.doc["closed_loop"].index)
+    assert closed_loop_entries(bank, None) == bank.doc["closed_loop"]

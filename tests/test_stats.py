@@ -106,3 +106,24 @@ def test_a_gate_on_an_interval_passes_fails_or_is_inconclusive(tmp_path):
     assert "inconclusive" in markdown(list(res.values()))
     with pytest.raises(InputError, match="physical range"):        # a rate above 1 in an interval is a damaged report
         evaluate_gates(report(iv(0.0, -0.1, 0.1, 10), iv(0.5, 0.2, 1.4, 10)), g)
+
+
+def test_a_cluster_bootstrap_is_as_wide_as_its_independent_units():
+    """Six copies of each of 50 independent values are 50 values of information, not 300: the
+    row bootstrap's interval is about sqrt(6) too narrow, the cluster bootstrap's is not."""
+    import numpy as np
+
+    from toolchain.evaluation.stats import summary
+
+    rng = np.random.default_rng(3)
+    base = rng.normal(size=50)
+    v = np.repeat(base, 6)
+    clusters = np.repeat(np.arange(50), 6)
+    rows = summary(v)
+    clus = summary(v, clusters=clusters)
+    alone = summary(base)
+    assert clus["clusters"] == 50 and clus["n"] == 300
+    assert abs(clus["half_width"] / alone["half_width"] - 1) < 0.15
+    assert clus["half_width"] / rows["half_width"] > 2.0
+    one = summary(v[:6], clusters=clusters[:6])                   # one cluster: no interval
+    assert one["ci_low"] is None and one["clusters"] == 1

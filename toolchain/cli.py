@@ -653,7 +653,7 @@ def _evaluate_bank(args, planners: dict, note: str) -> int:
         with atomic_file(args.out / "report.md", "w") as f:
             f.write(md + "\n")
     if args.json:
-        print(json.dumps({k: v for k, v in rep.items()}, indent=2, sort_keys=True, default=_json_default))
+        print(json.dumps(rep, indent=2, sort_keys=True, default=_json_default))
     else:
         print(md)
     return EXIT_OK
@@ -1080,6 +1080,18 @@ def _internal_error(exc: BaseException) -> int:
     return EXIT_INTERNAL
 
 
+def _error_file(line: str) -> None:
+    """Under a launcher that hides exit codes (torchrun exits 1 for any failed worker), the one line
+    of bad input also goes to $SDDT_ERROR_FILE, where the parent (the pipeline) reads it."""
+    path = os.environ.get("SDDT_ERROR_FILE")
+    if path:
+        try:
+            with open(path, "a") as f:
+                f.write(line + "\n")
+        except OSError:
+            pass
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -1087,6 +1099,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except InputError as e:
         print(f"sddt: error: {e.line()}", file=sys.stderr)
+        _error_file(e.line())
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("sddt: interrupted", file=sys.stderr)

@@ -296,12 +296,17 @@ def _tiers(bank, teacher, teacher_path, dplanner, student_path, schedule, pcfg, 
     fcfg = FeatureConfig(**manifest["features"])
     settings = TierSettings(seed=seed, chunk=chunk, closed_loop_scenarios=closed_loop_scenarios)
     tdig = _teacher_digest(teacher_path)
-    pc = {"timesteps": [int(t) for t in dplanner.make_sampler().timesteps], "cfg": repr(pcfg)}
+    pc = {"timesteps": [int(t) for t in dplanner.make_sampler().timesteps], "cfg": repr(pcfg), "schedule": manifest.get("schedule")}
     res_all: dict = {}
     outp: dict = {"bank": {"path": str(bank.path), "digest": bank.digest}, "tier_settings": settings.key()}
     for tier in tiers:
         key = cache_key(tdig, bank.digest, tier, settings, fcfg, pc)
-        ref = load_cached(key)
+        # rank 0 decides hit or miss for every rank (the ranks must run the same planners)
+        ref = load_cached(key) if shard.main else None
+        if not shard.gather(ref is not None)[0]:
+            ref = None
+        elif not shard.main:
+            ref = {"rows": []}                 # a hit: this rank does not run the teacher (rank 0 reports it)
         planners = {"deployable": SDDPlannerAdapter(dplanner)}
         if ref is None:
             planners = {"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)), **planners}

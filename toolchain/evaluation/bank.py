@@ -66,6 +66,8 @@ class BankConfig:
     closed_loop: int = 300            # closed-loop scenarios listed (the first logs' windows)
 
     def __post_init__(self):
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"the bank seed must be a non-negative integer, got {self.seed}")
         if self.logs < 3 or self.logs % 3:
             raise ValueError(f"bank logs must be a positive multiple of 3 (one per style per scene), got {self.logs}")
         if self.first_frame < 1 or self.one_shot_stride < 1 or self.horizon < 1 or self.closed_loop < 0:
@@ -340,13 +342,21 @@ def load_bank(path: str | Path, verify: bool = True) -> Bank:
         raise InputError(f, f"bank format {doc.get('format_version')!r} is not the supported {BANK_VERSION}")
     try:
         config_from(doc["config"], f)
-        for key, need in (("one_shot", ("id", "log", "frame", "style", "kind")), ("closed_loop", ("id", "log", "start", "steps", "style", "kind"))):
-            for e in doc[key]:
-                if not all(k in e for k in need) or not 0 <= int(e["log"]) < len(doc["logs"]):
-                    raise InputError(f, f"a {key} entry is malformed: {str(e)[:120]}")
+        from toolchain.logformat.topics import STYLES
+
         for r in doc["logs"]:
-            if not isinstance(r.get("file"), str) or Path(r["file"]).name != r["file"] or not isinstance(r.get("sha256"), str):
+            if not isinstance(r, dict) or not isinstance(r.get("file"), str) or Path(r["file"]).name != r["file"] \
+                    or not isinstance(r.get("sha256"), str):
                 raise InputError(f, f"a log record is malformed: {str(r)[:120]}")
+        ints = {"one_shot": ("log", "frame"), "closed_loop": ("log", "start", "steps")}
+        for key, need in (("one_shot", ("id", "log", "frame", "style", "kind")), ("closed_loop", ("id", "log", "start", "steps", "style", "kind"))):
+            if not isinstance(doc[key], list):
+                raise InputError(f, f"{key} is not a list")
+            for e in doc[key]:
+                if not isinstance(e, dict) or not all(k in e for k in need) \
+                        or not all(isinstance(e[k], int) and not isinstance(e[k], bool) and e[k] >= 0 for k in ints[key]) \
+                        or not e["log"] < len(doc["logs"]) or e["style"] not in STYLES or e["kind"] not in KINDS:
+                    raise InputError(f, f"a {key} entry is malformed: {str(e)[:120]}")
         if digest_of(doc) != doc.get("digest"):
             raise InputError(f, "its content does not match its digest (edited or damaged); rebuild it with `sddt data bench`")
     except (KeyError, TypeError, ValueError) as e:

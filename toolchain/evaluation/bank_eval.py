@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from toolchain.dataset.features import FeatureConfig
-from toolchain.evaluation.tiers import (TIERS, Shard, TierSettings, load_cached, run_closed_loop_tier, run_one_shot, store_cached,
+from toolchain.evaluation.tiers import (TIERS, Shard, TierSettings, closed_loop_entries, run_closed_loop_tier, run_one_shot,
                                         tier_report)
 
 REPORT_KIND = "sdd-bench-report"
@@ -28,38 +28,23 @@ def _throughput(tier: str, res: dict, entries: list[dict]) -> dict:
 
 
 def run_tier(tier: str, bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard, quiet: bool = False,
-             cache_keys: dict | None = None, shard_dir: Path | None = None) -> dict:
-    """{planner: result} for one tier; planners whose key in `cache_keys` hits the cache are not run
-    (and a fresh result of theirs is stored under that key by rank 0)."""
-    cache_keys = cache_keys or {}
-    cached = {}
-    for name, key in cache_keys.items():
-        got = load_cached(key) if key else None
-        if got is not None and (tier != "one_shot" or "plans" in got):
-            cached[name] = dict(got, cached=True)
-    todo = {n: p for n, p in planners.items() if n not in cached}
+             shard_dir: Path | None = None) -> dict:
+    """{planner: result} for one tier (the IDM baseline, the EP reference, only if asked for)."""
     fn = run_one_shot if tier == "one_shot" else run_closed_loop_tier
-    res = fn(bank, todo, fcfg, settings, shard, quiet=quiet, shard_dir=shard_dir,
+    res = fn(bank, planners, fcfg, settings, shard, quiet=quiet, shard_dir=shard_dir,
              label="one-shot" if tier == "one_shot" else "closed-loop")
-    if "idm" in cached and "idm" not in planners:
+    if "idm" not in planners:
         res.pop("idm", None)
-    for name, key in cache_keys.items():
-        if name in res and key and shard.main:
-            store_cached(key, res[name])
-    res.update(cached)
     return res
 
 
 def entries_of(bank, tier: str, settings: TierSettings) -> list[dict]:
-    if tier == "one_shot":
-        return bank.one_shot
-    n = settings.closed_loop_scenarios
-    return bank.closed_loop[:n] if n else bank.closed_loop
+    return bank.one_shot if tier == "one_shot" else closed_loop_entries(bank, settings.closed_loop_scenarios)
 
 
 def report_tier(tier: str, bank, res: dict, reference: str, settings: TierSettings) -> dict:
     entries = entries_of(bank, tier, settings)
-    rep = tier_report(res, reference, entries)
+    rep = tier_report(res, reference)
     rep["throughput"] = {name: _throughput(tier, r, entries) for name, r in res.items()}
     return rep
 
@@ -73,8 +58,6 @@ def evaluate_bank(bank, planners: dict, fcfg: FeatureConfig, tiers=TIERS, settin
            "features": fcfg.to_dict(), "reference": reference, "planners": list(planners)}
     for tier in tiers:
         res = run_tier(tier, bank, planners, fcfg, settings, shard, quiet, shard_dir=shard_dir)
-        if "idm" not in planners:
-            res.pop("idm", None)
         out[tier] = report_tier(tier, bank, res, reference, settings)
         out[tier]["per_scenario"] = {name: r["rows"] for name, r in res.items()}
     return out
@@ -94,7 +77,8 @@ COLUMNS = (("PDMS", "pdms"), ("SM-PDMS", "sm_pdms"), ("NC", "nc"), ("DAC", "dac"
 
 def markdown(rep: dict) -> str:
     lines = [f"Benchmark bank `{rep['bank']['path']}` (digest {rep['bank']['digest']}); paired deltas against "
-             f"**{rep['reference']}** (same scenes, same noise); 95 % intervals from a bootstrap stratified by kind x style.", ""]
+             f"**{rep['reference']}** (same scenes, same noise); 95 % intervals from a bootstrap over scenes (a scene's style "
+             "variants and instants resampled together).", ""]
     for tier in TIERS:
         if tier not in rep:
             continue

@@ -318,6 +318,8 @@ def nearby_agents(traj: np.ndarray, ego_size, agents: SceneAgents, horizon: floa
     A = len(agents.length)
     if not A:
         return np.zeros(0, dtype=np.int64)
+    if not np.isfinite(traj[:, :3]).all():
+        return np.arange(A)                    # no cut on a trajectory with holes: every agent is kept
     reach = float(np.hypot(*ego_size)) / 2 + float(raw_speed(traj).max(initial=0.0)) * horizon + 1.0
     half = np.hypot(agents.length, agents.width) / 2
     xy = np.where(agents.present[..., None], agents.xy, np.inf)                                  # (A, T, 2)
@@ -334,13 +336,14 @@ def score_trajectory(traj: np.ndarray, ego_size, agents: SceneAgents, drivable: 
                      reference_progress: float, style: str, cfg: MetricConfig = MetricConfig()) -> dict:
     """Every sub-metric, PDMS and SM-PDMS of one trajectory (on the agents that can matter:
     `nearby_agents`; collision events name agents by their index in `agents`)."""
-    keep = nearby_agents(traj, ego_size, agents, max([cfg.pdms_ttc_horizon, *cfg.style.ttc_threshold.values()]))
+    longest = max([cfg.pdms_ttc_horizon, *cfg.style.ttc_threshold.values()])
+    keep = nearby_agents(traj, ego_size, agents, longest)
     agents = subset(agents, keep)
     nc, events = no_collision(traj, ego_size, agents, cfg)
     for ev in events:
         ev["agent"] = int(keep[ev["agent"]])
     dac, off = drivable_area_compliance(traj, ego_size, drivable)
-    hit = ttc_first_hit(traj, ego_size, agents, max(cfg.pdms_ttc_horizon, *cfg.style.ttc_threshold.values()), cfg)
+    hit = ttc_first_hit(traj, ego_size, agents, longest, cfg)
     ttc_within = lambda h: 1.0 if hit is None or hit > int(round(h / DT)) else 0.0   # noqa: E731
     ttc = ttc_within(cfg.pdms_ttc_horizon)
     c, _ = comfort_ok(traj, cfg.comfort, cfg.savgol_window)

@@ -13,7 +13,10 @@ resolved by the interval (`resolve`): pass when the whole interval is on the all
 when the whole interval is outside, inconclusive when it straddles the bound, with an estimate of
 the scenarios that would resolve it (the half-width shrinks as 1 / sqrt(n)).
 
-Strata smaller than MIN_STRATUM are pooled (a stratum of one would add no variance). A known
+Strata smaller than MIN_STRATUM are pooled (a stratum of one would add no variance). Values that
+are not independent (a bank's entries of one scene: its three style variants, its instants, its
+windows) are resampled as whole clusters instead (`clusters`): the interval is then as wide as the
+number of independent scenes warrants, not the number of rows. A known
 limit: a sample with no variance at all (300 scenarios, not one collision flipped) gets a
 zero-width interval; for rare events that says "not seen", not "impossible" (the rule of three:
 a true rate up to 3 / n is consistent with zero events in n).
@@ -54,13 +57,23 @@ def _groups(n: int, strata) -> list[np.ndarray]:
     return groups
 
 
-def bootstrap_means(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED) -> np.ndarray:
+def bootstrap_means(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED, clusters=None) -> np.ndarray:
     """(n_boot,) means of stratified bootstrap replicates of `values` (each stratum resampled
-    with replacement to its own size)."""
+    with replacement to its own size). `clusters` (a label per value, instead of strata): whole
+    clusters are resampled, each replicate the mean over the values of the clusters drawn."""
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 1 or not np.isfinite(v).all():
         raise ValueError("values must be a 1-d array of finite numbers")
     rng = np.random.default_rng(seed)
+    if clusters is not None:
+        if strata is not None:
+            raise ValueError("give strata or clusters, not both")
+        if len(clusters) != len(v):
+            raise ValueError(f"{len(clusters)} cluster labels for {len(v)} values")
+        _, inv = np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)
+        sums, counts = np.bincount(inv, weights=v), np.bincount(inv).astype(np.float64)
+        draw = rng.integers(0, len(sums), size=(n_boot, len(sums)))
+        return sums[draw].sum(axis=1) / counts[draw].sum(axis=1)
     total = np.zeros(n_boot)
     for idx in _groups(len(v), strata):
         draw = rng.integers(0, len(idx), size=(n_boot, len(idx)))
@@ -68,27 +81,30 @@ def bootstrap_means(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED)
     return total / len(v)
 
 
-def summary(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED, level: float = LEVEL) -> dict:
-    """{mean, ci_low, ci_high, half_width, n} of `values`; the interval is None below 2 values."""
+def summary(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED, level: float = LEVEL, clusters=None) -> dict:
+    """{mean, ci_low, ci_high, half_width, n} of `values` (and `clusters`, their number, when the
+    bootstrap resamples clusters); the interval is None below 2 values (or 2 clusters)."""
     v = np.asarray(values, dtype=np.float64)
     n = int(v.size)
     if n == 0:
         return {"mean": None, "ci_low": None, "ci_high": None, "half_width": None, "n": 0}
     mean = float(v.mean())
-    if n < 2:
-        return {"mean": mean, "ci_low": None, "ci_high": None, "half_width": None, "n": n}
-    reps = bootstrap_means(v, strata, n_boot, seed)
+    k = None if clusters is None else len({str(c) for c in clusters})
+    extra = {} if k is None else {"clusters": k}
+    if n < 2 or (k is not None and k < 2):
+        return {"mean": mean, "ci_low": None, "ci_high": None, "half_width": None, "n": n, **extra}
+    reps = bootstrap_means(v, strata, n_boot, seed, clusters)
     lo, hi = np.quantile(reps, [(1 - level) / 2, (1 + level) / 2])
-    return {"mean": mean, "ci_low": float(lo), "ci_high": float(hi), "half_width": float((hi - lo) / 2), "n": n}
+    return {"mean": mean, "ci_low": float(lo), "ci_high": float(hi), "half_width": float((hi - lo) / 2), "n": n, **extra}
 
 
-def paired_delta(a, b, strata=None, n_boot: int = N_BOOT, seed: int = SEED, level: float = LEVEL) -> dict:
+def paired_delta(a, b, strata=None, n_boot: int = N_BOOT, seed: int = SEED, level: float = LEVEL, clusters=None) -> dict:
     """summary() of b - a, scenario by scenario (a and b: the two planners' scores on the same
     scenarios, in the same order)."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape:
         raise ValueError(f"paired scores differ in shape: {a.shape} vs {b.shape}")
-    return summary(b - a, strata, n_boot, seed, level)
+    return summary(b - a, strata, n_boot, seed, level, clusters)
 
 
 def resolve(stat: dict, min: float | None = None, max: float | None = None) -> dict:  # noqa: A002 - the gate's own words

@@ -82,19 +82,14 @@ class Shard:
         dist.all_gather_object(out, obj)
         return out
 
-    def barrier(self) -> None:
-        if self.world > 1:
-            import torch.distributed as dist
-
-            dist.barrier()
-
 
 _SHARD: Shard | None = None
 
 
 def shard_from_env() -> Shard:
     """The torchrun job this process belongs to (WORLD_SIZE / RANK / LOCAL_WORLD_SIZE from torchrun),
-    its process group initialised once (gloo on the CPU, NCCL when CUDA is there); one process
+    its process group initialised once (gloo: the ranks exchange CPU objects; on CUDA each rank
+    takes the GPU of its LOCAL_RANK); one process
     otherwise. Intra-op threads: SDDT_THREADS, else under torchrun the usable cores shared among the
     node's ranks (bit-identical results across process counts need the same threads per process)."""
     global _SHARD
@@ -112,10 +107,16 @@ def shard_from_env() -> Shard:
         return _SHARD
     import torch.distributed as dist
 
-    rank = int(os.environ["RANK"])
-    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+    try:
+        rank = int(os.environ["RANK"])
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+    except (KeyError, ValueError):
+        raise InputError(None, f"WORLD_SIZE={world} without a valid RANK: start the ranks with torchrun") from None
+    if torch.cuda.is_available():         # each rank its own GPU (the models go where --device says)
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        # gloo: what the ranks exchange is pickled CPU rows and plans, whatever device plans
+        dist.init_process_group("gloo")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if not threads:
         torch.set_num_threads(max(1, cores // local_world))
@@ -148,7 +149,9 @@ class _Logs:
 
 
 def _check_fits(bank, entries, fcfg: FeatureConfig, tier: str) -> None:
-    first = min((e["frame"] if tier == "one_shot" else e["start"]) for e in entries) if entries else 0
+    if not entries:
+        raise InputError(bank.path, f"has no {tier} entries (build the bank with some, or leave the tier out)")
+    first = min((e["frame"] if tier == "one_shot" else e["start"]) for e in entries)
     if first < fcfg.history:
         raise InputError(bank.path, f"its {tier} entries start at frame {first}, before the model's {fcfg.history}-frame history")
 
@@ -157,11 +160,22 @@ def _batch(samples: list[dict]) -> dict:
     return {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
 
 
-def _row(m: dict, entry: dict) -> dict:
+def _row(m: dict, entry: dict, bank) -> dict:
     r = {k: float(m[k]) for k in ("pdms", "sm_pdms", "nc", "dac", "ttc", "comfort", "ep", "ttc_style", "comfort_style", "ep_style", "progress_m")}
     r["collision_rate"] = float(any(ev["at_fault"] for ev in m["collisions"]))
-    r.update(id=entry["id"], kind=entry["kind"], style=entry["style"])
+    r.update(id=entry["id"], kind=entry["kind"], style=entry["style"], scene=scene_of(bank, entry))
     return r
+
+
+def scene_of(bank, entry: dict) -> str:
+    """The scene an entry belongs to (the bootstrap's cluster): its log's scene_index (the three
+    style variants of a scene share it), else its log."""
+    rec = bank.doc["logs"][entry["log"]]
+    return str(rec.get("scene_index", entry["log"]))
+
+
+def _chunks(n: int, size: int) -> list[list[int]]:
+    return [list(range(lo, min(lo + size, n))) for lo in range(0, n, size)]
 
 
 def track_plan(e0: np.ndarray, plan_w: np.ndarray, wheelbase: float, steps: int = ONE_SHOT_STEPS) -> np.ndarray:
@@ -191,7 +205,7 @@ def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettin
     logs = _Logs(bank, fcfg)
     F = fcfg.future
     steps = min(ONE_SHOT_STEPS, F)
-    chunks = [list(range(lo, min(lo + settings.chunk, len(entries)))) for lo in range(0, len(entries), settings.chunk)]
+    chunks = _chunks(len(entries), settings.chunk)
     mine = [c for c in range(len(chunks)) if shard.owns(c)]
     local: dict = {n: {} for n in order}
     seconds = {n: 0.0 for n in order}
@@ -220,9 +234,9 @@ def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettin
                         ref_prog[i] = max(route_progress(expert, route), route_progress(traj, route))
                     agents = agents_on(logs.tracks(e["log"]), frames)
                     m = score_trajectory(traj, log.ego_size, agents, log.map.drivable_area, route, ref_prog[i], e["style"], metric_cfg)
-                    row = _row(m, e)
+                    row = _row(m, e, bank)
                     hor = min(F, log.num_frames - 1 - f)
-                    row["ade"], row["fde"] = displacement_errors(np.vstack([e0[:3], plan_w[:hor]]), log.ego[f:f + hor + 1, :3])
+                    row["ade"], row["fde"] = displacement_errors(plan_w[:hor], log.ego[f + 1:f + hor + 1, :3])
                     row["speed"] = float(style_statistics(traj, agents, log.ego_size)["speed"])
                     local[name][i] = (row, plans[j, :, :2].astype(np.float32))
                 seconds[name] += time.perf_counter() - t0
@@ -237,7 +251,7 @@ def one_shot_plans(bank, planner, fcfg: FeatureConfig, settings: TierSettings, s
     entries = bank.one_shot
     _check_fits(bank, entries, fcfg, "one_shot")
     logs = _Logs(bank, fcfg)
-    chunks = [list(range(lo, min(lo + settings.chunk, len(entries)))) for lo in range(0, len(entries), settings.chunk)]
+    chunks = _chunks(len(entries), settings.chunk)
     mine = [c for c in range(len(chunks)) if shard.owns(c)]
     local = {}
     with Progress(sum(len(chunks[c]) for c in mine), label, unit="scene", quiet=quiet or not shard.main) as bar:
@@ -252,7 +266,25 @@ def one_shot_plans(bank, planner, fcfg: FeatureConfig, settings: TierSettings, s
     got: dict = {}
     for part in shard.gather(local):
         got.update(part)
+    if sorted(got) != list(range(len(entries))):
+        raise RuntimeError(f"the shards returned {len(got)} of {len(entries)} plans")
     return np.stack([got[i] for i in range(len(entries))])
+
+
+def closed_loop_entries(bank, n: int | None) -> list[dict]:
+    """The closed-loop windows a run of `n` takes (all without n): each log's first window before any
+    log's second, in bank order, so n windows span about n / 3 scenes (each with its three styles)
+    rather than n / 6; returned in bank order."""
+    entries = bank.closed_loop
+    if not n or n >= len(entries):
+        return list(entries)
+    seen: dict = {}
+    rank = []
+    for i, e in enumerate(entries):
+        k = seen.get(e["log"], 0)
+        seen[e["log"]] = k + 1
+        rank.append((k, i))
+    return [entries[i] for i in sorted(i for _, i in sorted(rank)[:n])]
 
 
 def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
@@ -265,13 +297,13 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
     result["worst"] = {"drop", "rollouts": {name: Rollout}, "rows": {name: row}} (for a figure)."""
     from toolchain.evaluation.baselines import IDMPlanner
 
-    entries = bank.closed_loop[:settings.closed_loop_scenarios] if settings.closed_loop_scenarios else bank.closed_loop
+    entries = closed_loop_entries(bank, settings.closed_loop_scenarios)
     _check_fits(bank, entries, fcfg, "closed_loop")
     planners = dict(planners)
     planners.setdefault("idm", IDMPlanner())
     order = ["idm"] + [n for n in planners if n != "idm"]
     logs = _Logs(bank, fcfg)
-    chunks = [list(range(lo, min(lo + settings.chunk, len(entries)))) for lo in range(0, len(entries), settings.chunk)]
+    chunks = _chunks(len(entries), settings.chunk)
     mine = [c for c in range(len(chunks)) if shard.owns(c)]
     local: dict = {n: {} for n in order}
     seconds = {n: 0.0 for n in order}
@@ -291,7 +323,7 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
                     if name == "idm":
                         ref[i] = max(route_progress(sc.expert, route), route_progress(r.trajectory, route))
                     m = score_trajectory(r.trajectory, sc.log.ego_size, r.agents, sc.log.map.drivable_area, route, ref[i], sc.style, metric_cfg)
-                    row = _row(m, entries[i])
+                    row = _row(m, entries[i], bank)
                     row["ade"], row["fde"] = displacement_errors(r.trajectory, sc.expert)
                     row["speed"] = float(style_statistics(r.trajectory, r.agents, sc.log.ego_size)["speed"])
                     local[name][i] = (row, None)
@@ -350,14 +382,16 @@ def _r(d: dict) -> dict:
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
 
 
-def tier_report(result: dict, reference: str, entries: list[dict]) -> dict:
+def tier_report(result: dict, reference: str) -> dict:
     """Every planner's metrics and every planner's paired delta to `reference`, each as {mean,
-    ci_low, ci_high, half_width, n} (stratified by kind x style), overall, by kind and by style;
+    ci_low, ci_high, half_width, n, clusters} (a bootstrap over scenes), overall, by kind and by style;
     `resolution`: the PDMS delta's half-width per planner (what the comparison can resolve)."""
     rows0 = result[reference]["rows"]
-    strata = [f"{r['kind']}|{r['style']}" for r in rows0]
+    # a scene's entries are not independent (three style variants, several instants or windows each):
+    # the bootstrap resamples scenes (clusters), so an interval is as wide as the scenes warrant
+    scenes = [r.get("scene", r["id"]) for r in rows0]
     by = {"kind": sorted({r["kind"] for r in rows0}), "style": [s for s in STYLES if any(r["style"] == s for r in rows0)]}
-    rep: dict = {"scenarios": len(rows0), "reference": reference, "strata": "kind x style",
+    rep: dict = {"scenarios": len(rows0), "scenes": len(set(scenes)), "reference": reference, "bootstrap": "scene clusters",
                  "composition": {"by_kind": {k: sum(r["kind"] == k for r in rows0) for k in by["kind"]},
                                  "by_style": {s: sum(r["style"] == s for r in rows0) for s in by["style"]}},
                  "planners": {}, "deltas": {}, "resolution": {}}
@@ -365,13 +399,13 @@ def tier_report(result: dict, reference: str, entries: list[dict]) -> dict:
         rows = res["rows"]
         if [r["id"] for r in rows] != [r["id"] for r in rows0]:
             raise RuntimeError(f"{name}'s rows are not on the reference's scenarios")
-        p = {k: _r(summary(_values(rows, k), strata)) for k in SCORES + EXTRA if all(np.isfinite(r.get(k, np.nan)) for r in rows)}
+        p = {k: _r(summary(_values(rows, k), clusters=scenes)) for k in SCORES + EXTRA if all(np.isfinite(r.get(k, np.nan)) for r in rows)}
         for axis, labels in by.items():
             p[f"by_{axis}"] = {}
             for lab in labels:
                 sel = [i for i, r in enumerate(rows) if r[axis] == lab]
-                st = [strata[i] for i in sel]
-                p[f"by_{axis}"][lab] = {k: _r(summary(_values([rows[i] for i in sel], k), st)) for k in BREAKDOWN}
+                sc = [scenes[i] for i in sel]
+                p[f"by_{axis}"][lab] = {k: _r(summary(_values([rows[i] for i in sel], k), clusters=sc)) for k in BREAKDOWN}
         rep["planners"][name] = p
         if name == reference:
             continue
@@ -379,13 +413,13 @@ def tier_report(result: dict, reference: str, entries: list[dict]) -> dict:
         for k in SCORES + EXTRA:
             a, b = _values(rows0, k), _values(rows, k)
             if np.isfinite(a).all() and np.isfinite(b).all():
-                d[k] = _r(paired_delta(a, b, strata))
+                d[k] = _r(paired_delta(a, b, clusters=scenes))
         for axis, labels in by.items():
             d[f"by_{axis}"] = {}
             for lab in labels:
                 sel = [i for i, r in enumerate(rows) if r[axis] == lab]
-                st = [strata[i] for i in sel]
-                d[f"by_{axis}"][lab] = {k: _r(paired_delta(_values([rows0[i] for i in sel], k), _values([rows[i] for i in sel], k), st))
+                sc = [scenes[i] for i in sel]
+                d[f"by_{axis}"][lab] = {k: _r(paired_delta(_values([rows0[i] for i in sel], k), _values([rows[i] for i in sel], k), clusters=sc))
                                         for k in BREAKDOWN}
         rep["deltas"][name] = d
         rep["resolution"][name] = {"pdms_delta_half_width": d.get("pdms", {}).get("half_width")}
@@ -407,18 +441,22 @@ def cache_key(planner_digest: str, bank_digest: str, tier: str, settings: TierSe
               planner_cfg: dict, metric_cfg: MetricConfig = MetricConfig()) -> str:
     """SHA-256 (20 hex) of what a planner's per-scenario results on a tier depend on: the planner's
     weights, the bank, the tier and its settings, the features, the planner config (sampler, K,
-    guidance, selection), the metrics and the evaluation code."""
+    guidance, selection, noise schedule), the metrics, the evaluation code and the code that cuts
+    the planner's inputs, torch's version and the thread count."""
     from toolchain.compile_cache import code_digest
 
-    root = Path(__file__).resolve().parent
-    code = hashlib.sha256(b"".join((root / f).read_bytes() for f in ("tiers.py", "closed_loop.py", "metrics.py", "scenario.py",
-                                                                      "baselines.py", "geometry.py"))).hexdigest()[:12]
+    root = Path(__file__).resolve().parent.parent
+    files = [root / "evaluation" / f for f in ("tiers.py", "closed_loop.py", "metrics.py", "scenario.py", "baselines.py", "geometry.py",
+                                                "bank.py")]
+    files += [root / "dataset" / "features.py", root / "logformat" / "reader.py"]     # the planner's inputs
+    code = hashlib.sha256(b"".join(f.read_bytes() for f in files)).hexdigest()[:12]
     st = settings.key()
     if tier == "one_shot":               # what the one-shot results do not depend on
         st.pop("closed_loop_scenarios", None)
         st.pop("reactive", None)
     body = {"planner": planner_digest, "bank": bank_digest, "tier": tier, "settings": st, "features": fcfg.to_dict(),
-            "planner_cfg": planner_cfg, "metrics": repr(metric_cfg), "code": code, "planner_code": code_digest()}
+            "planner_cfg": planner_cfg, "metrics": repr(metric_cfg), "code": code, "planner_code": code_digest(),
+            "torch": torch.__version__, "threads": torch.get_num_threads()}
     return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 

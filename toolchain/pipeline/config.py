@@ -117,8 +117,9 @@ class ValidateStage:
     closed_loop: bool = True          # the closed-loop tier
     closed_loop_scenarios: int = 0    # the first N of the bank's closed-loop windows; 0: all
     chunk: int = 32                   # scenes per planner batch (part of the results' identity)
-    # processes the tiers are sharded over (torchrun, gloo; 1: in this process). Results are the same
-    # bit for bit at any count (not in the key); on this 2-core CPU 2 halves the tiers' Python-bound scoring
+    # processes the tiers are sharded over (torchrun, gloo; 1: in this process). A chunk's numbers do not
+    # depend on the rank that ran it, but the thread count per process is part of the results' identity,
+    # so `workers` is in the key; on this 2-core CPU 2 halves the tiers' Python-bound scoring
     workers: int = 1
     student: bool = True              # also measure and predict the FP32 student on the host
     seed: int = 0
@@ -130,7 +131,7 @@ class ValidateStage:
     # held-out workloads cost an ~80 s AOTI build once per torch and CPU (cached in ~/.cache/sddt)
     host_compiled: bool = True
 
-    RUNTIME = ("workers",)
+    RUNTIME = ()
 
 
 @dataclass(frozen=True)

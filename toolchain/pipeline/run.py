@@ -398,7 +398,8 @@ class ValidateStage(Stage):
                f"predicted_total_ms[{c.profile}]": t.get("total_ms")}
         for tier in tiers:
             d = r["fidelity"][tier]["deltas"]["deployable"]["pdms"]
-            out[f"{tier}_pdms_delta"] = f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}] (n {d['n']})"
+            ci = "" if d.get("ci_low") is None else f" [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]"
+            out[f"{tier}_pdms_delta"] = f"{d['mean']:+.2f}{ci} (n {d['n']})"
         return out
 
 
@@ -424,13 +425,18 @@ class ValidateStage(Stage):
         argv += ["--scenarios", str(c.closed_loop_scenarios)] if c.closed_loop_scenarios else []
         argv += [f for t, f in (("one_shot", "--no-one-shot"), ("closed_loop", "--no-closed-loop")) if t not in tiers]
         argv += ["--quiet"] if quiet else []
-        env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+        # torchrun exits 1 whatever its workers' codes: a rank refusing its input leaves its one line here
+        err = self.run.root / "logs" / "validate.input-error"
+        err.unlink(missing_ok=True)
+        env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"), SDDT_ERROR_FILE=str(err))
         p = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=None if not quiet else subprocess.PIPE, text=True, env=env)
-        if p.returncode == 2:
-            tail = (p.stderr or "").strip().splitlines()[-1:] if quiet else []
-            raise InputError(self.run.where, "validate refused its input: " + (tail[0].removeprefix("sddt: error: ") if tail else "see the line above"))
+        if err.is_file():
+            line = err.read_text().strip().splitlines()[0].removeprefix("sddt: error: ")
+            err.unlink()
+            path, _, msg = line.partition(": ")
+            raise InputError(path or None, msg or line)
         if p.returncode != 0:
-            tail = (p.stderr or "").strip().splitlines()[-1:] if quiet else []
+            tail = [ln for ln in (p.stderr or "").strip().splitlines() if ln.startswith("sddt: ")][-1:] if quiet else []
             raise RuntimeError(f"sddt validate under torchrun ({c.workers} processes) exited {p.returncode}"
                                + (f": {tail[0]}" if tail else ""))
         return strict_json.load_file(self.out / "report.json")
