@@ -292,3 +292,13 @@ def test_a_closed_loop_subset_spans_scenes_before_windows(bank_dir):
     sub = closed_loop_entries(bank, len(bank.doc["logs"]))
     assert len({e["log"] for e in sub}) == len(sub) and sub == sorted(sub, key=bank.doc["closed_loop"].index)
     assert closed_loop_entries(bank, None) == bank.doc["closed_loop"]
+
+
+def test_bad_input_under_a_launcher_leaves_its_line_in_the_error_file(tmp_path):
+    """torchrun exits 1 whatever its workers' codes; a worker's one line of bad input also goes to
+    $SDDT_ERROR_FILE, where the pipeline's sharded validate reads it back as bad input."""
+    import os
+
+    err = tmp_path / "err"
+    r = _sddt("evaluate", "--bank", tmp_path / "nowhere", "--planners", "cv", "--quiet", env=dict(os.environ, SDDT_ERROR_FILE=str(err)))
+    assert r.returncode == 2 and err.read_text().strip() == r.stderr.strip().removeprefix("sddt: error: ")

@@ -17,6 +17,7 @@ graphs; the requested profile is `latency.target`.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -189,6 +190,8 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     if data_dir is not None:
         _check_splits(data_dir)
     bk = None
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1 and (bank is None or not tiers):
+        raise InputError(None, "under torchrun validate shards only the bank's tiers: give --bank (and a tier), or run one process")
     if bank is not None and tiers:
         from toolchain.evaluation.bank import load_bank
 
