@@ -28,9 +28,11 @@ DATASET = $(RUN)/stages/data/out/dataset
 # worst-case renders, per-stage latency on this host and predicted on Jetson Orin) and runs the release
 # gates; every stage is cached in $(RUN) and a killed run resumes. Then the deployable plans over
 # one held-out log (an MCAP that opens in Foxglove).
+# The pipeline's exit code is kept: 1 (a release gate failed) still plans over the log, then exits 1.
 run: $(STAMP)
-	$(BIN)/sddt pipeline --out $(RUN)
-	$(BIN)/sddt plan --artifact $(RUN)/deployable --log $$($(BIN)/python -c "import json; d = '$(RUN)/stages/data/out'; m = json.load(open(d + '/dataset/manifest.json')); print(d + '/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap --quiet
+	$(BIN)/sddt pipeline --out $(RUN); rc=$$?; [ $$rc -le 1 ] || exit $$rc; \
+	$(BIN)/sddt plan --artifact $(RUN)/deployable --log $$($(BIN)/python -c "import json; d = '$(RUN)/stages/data/out'; m = json.load(open(d + '/dataset/manifest.json')); print(d + '/logs/' + next(s['file'] for s in m['sources'] if s['split'] == 'test'))") --style aggressive --out $(RUN)/plans_aggressive.mcap --quiet || exit $$?; \
+	exit $$rc
 
 test: $(STAMP)
 	$(BIN)/ruff check .
