@@ -145,7 +145,7 @@ def test_smoke_pipeline_caches_resumes_and_gates(tmp_path):
     fid = json.loads((run / "reports/report.json").read_text())["fidelity"]
     bank = json.loads((run / "stages/bench/out/bank/bank.json").read_text())
     assert fid["one_shot"]["scenarios"] == len(bank["one_shot"]) and fid["bank"]["digest"] == bank["digest"]
-    assert set(fid["one_shot"]["deltas"]["deployable"]["pdms"]) == {"mean", "ci_low", "ci_high", "half_width", "n"}
+    assert {"mean", "ci_low", "ci_high", "half_width", "n", "clusters"} == set(fid["one_shot"]["deltas"]["deployable"]["pdms"])
     assert "closed_loop" not in fid
     viz_rec = json.loads((run / "stages/viz/stage.json").read_text())["numbers"]
     assert viz_rec["calls"] > 0 and set(viz_rec["styles_mean_speed"]) == {"aggressive", "normal", "conservative"}
