@@ -527,7 +527,6 @@ def cmd_viz(args) -> int:
 
 # ---- evaluate ----------------------------------------------------------------------------------------
 def cmd_evaluate(args) -> int:
-    from toolchain.atomic import write_json
     from toolchain.evaluation.baselines import ConstantVelocityPlanner, IDMPlanner, LogReplayPlanner, SDDPlannerAdapter
     from toolchain.evaluation.evaluate import evaluate, markdown
 
@@ -602,13 +601,17 @@ def cmd_evaluate(args) -> int:
     from toolchain.atomic import finite
 
     res = finite(res)
-    md = markdown(res, note)
+    return _write_evaluation(args, res, markdown(res, note), "evaluation")
+
+
+def _write_evaluation(args, res: dict, md: str, stem: str) -> int:
+    """OUT/<stem>.json and OUT/<stem>.md (with --out), then the Markdown, or the JSON with --json."""
+    from toolchain.atomic import atomic_file, write_json
+
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "evaluation.json", res)
-        from toolchain.atomic import atomic_file
-
-        with atomic_file(args.out / "evaluation.md", "w") as f:
+        write_json(args.out / f"{stem}.json", res)
+        with atomic_file(args.out / f"{stem}.md", "w") as f:
             f.write(md + "\n")
     if args.json:
         print(json.dumps(res, indent=2, sort_keys=True, default=_json_default))
@@ -620,7 +623,7 @@ def cmd_evaluate(args) -> int:
 def _evaluate_bank(args, planners: dict, note: str) -> int:
     """`sddt evaluate --bank`: both tiers (or one) on a benchmark bank, sharded under torchrun; rank 0
     prints and writes report.json / report.md."""
-    from toolchain.atomic import atomic_file, finite, write_json
+    from toolchain.atomic import finite
     from toolchain.dataset.features import FeatureConfig
     from toolchain.evaluation.bank import load_bank
     from toolchain.evaluation.bank_eval import evaluate_bank, markdown
@@ -646,17 +649,7 @@ def _evaluate_bank(args, planners: dict, note: str) -> int:
     rep["note"] = note
     rep["world_size"] = shard.world
     rep = finite(rep)
-    md = markdown(rep)
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "report.json", rep)
-        with atomic_file(args.out / "report.md", "w") as f:
-            f.write(md + "\n")
-    if args.json:
-        print(json.dumps(rep, indent=2, sort_keys=True, default=_json_default))
-    else:
-        print(md)
-    return EXIT_OK
+    return _write_evaluation(args, rep, markdown(rep), "report")
 
 
 def _recorded_dataset(data, artifacts, models) -> Path:
