@@ -62,6 +62,7 @@ from toolchain.diffusion.samplers import ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
 from toolchain.errors import InputError
 from toolchain.gitrev import git_commit
+from toolchain.planning.safety import SafetyConfig
 from toolchain.provenance import checkpoint_dataset, dataset_digest, locate_dataset, relative_to_dir
 
 QUANT_VERSION = "1"
@@ -391,7 +392,8 @@ def _export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> 
             "model_config": qmeta["model_config"], "schedule": qmeta["schedule"], "features": qmeta["features"],
             "quant_config": qmeta["quant_config"],
             "planner": {"sampler": "ddim", "steps": len(qmeta["timesteps"]), "timesteps": list(qmeta["timesteps"]),
-                        "candidates": K, "guidance": qmeta["quant_config"]["guidance"], "selection": "cost"},
+                        "candidates": K, "guidance": qmeta["quant_config"]["guidance"], "selection": "cost",
+                        "safety": SafetyConfig().to_dict()},
             "policy": qmeta["policy"], "calibration": qmeta["calibration"], "timesteps": qmeta["timesteps"],
             "normalization": qmeta["normalization"],
             "versions": {"torch": torch.__version__, "toolchain": __version__, "python": platform.python_version()},
@@ -484,7 +486,8 @@ def planner_section(manifest: dict, where) -> dict:
     if not isinstance(p, dict):
         raise InputError(where, "has no planner section")
     out = {"sampler": p.get("sampler"), "steps": p.get("steps"), "candidates": p.get("candidates"),
-           "guidance": p.get("guidance"), "selection": p.get("selection", "cost"), "timesteps": p.get("timesteps", ts)}
+           "guidance": p.get("guidance"), "selection": p.get("selection", "cost"), "timesteps": p.get("timesteps", ts),
+           "safety": p.get("safety", {})}
     isint = lambda v: isinstance(v, int) and not isinstance(v, bool)  # noqa: E731
     problems = []
     if out["sampler"] != "ddim":
@@ -497,6 +500,12 @@ def planner_section(manifest: dict, where) -> dict:
         problems.append(f"selection {out['selection']!r} is not one of {SELECTION_MODES}")
     if not isinstance(ts, list) or not ts or not all(isint(t) for t in ts) or out["timesteps"] != ts or out["steps"] != len(ts):
         problems.append(f"steps {out['steps']!r} / timesteps do not agree with the manifest's timesteps")
+    try:                               # safety-first selection: absent (an artifact before it) = the defaults
+        if not isinstance(out["safety"], dict):
+            raise TypeError("not an object")
+        out["safety"] = SafetyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in out["safety"].items()})
+    except (TypeError, ValueError) as e:
+        problems.append(f"safety {out['safety']!r} is not a safety configuration ({e})")
     if problems:
         raise InputError(where, "planner section: " + "; ".join(problems))
     return out
@@ -511,7 +520,8 @@ def planner_config(manifest: dict, where):
 
     p = planner_section(manifest, where)
     return PlannerConfig(num_candidates=p["candidates"], sampler=SamplerSpec("ddim", p["steps"], timesteps=tuple(p["timesteps"])),
-                         guidance=GuidanceConfig(mode=p["guidance"]), selection=SelectionConfig(mode=p["selection"]))
+                         guidance=GuidanceConfig(mode=p["guidance"]),
+                         selection=SelectionConfig(mode=p["selection"], safety=p["safety"]))
 
 
 def read_run_record(path: str | Path) -> dict:

@@ -18,6 +18,7 @@ from quant.artifact import (ARTIFACT_FILES, RUN_RECORD, artifact_dataset, export
 from quant.config import QuantConfig
 from toolchain import cli
 from toolchain.diffusion.samplers import ddim_timesteps
+from toolchain.planning.safety import SafetyConfig
 from toolchain.errors import InputError
 
 TINY = QuantConfig(calib_scenes=4, calib_batch=4, candidates=4, sensitivity=False, report_scenes=2)
@@ -61,8 +62,9 @@ def test_the_manifest_planner_section_is_the_one_source(art, smoke_run, one_log,
     rc, _ = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "p.mcap",
                   "--every", "60", "--quiet")
     assert rc == 0
+    assert p["safety"]["enabled"] is True and planner.cfg.selection.safety == SafetyConfig()
     for flag, value in (("--candidates", "16"), ("--guidance", "off"), ("--selection", "base"), ("--steps", "10"),
-                        ("--sampler", "ddpm")):
+                        ("--sampler", "ddpm"), ("--safety", "off")):
         rc, err = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "x.mcap",
                         flag, value)
         assert rc == 2 and str(art) in err and f"manifest fixes {flag}" in err and len(err.splitlines()) == 1, err
@@ -70,6 +72,16 @@ def test_the_manifest_planner_section_is_the_one_source(art, smoke_run, one_log,
     rc, _ = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "y.mcap",
                   "--every", "60", "--candidates", "4", "--quiet")                            # the manifest's own value
     assert rc == 0
+
+
+def test_a_manifest_safety_section_that_is_not_one_is_refused(art):
+    m = read_manifest(art)
+    for bad in ({"profiles": [9.0]}, {"nope": 1}, [1, 2]):
+        mm = dict(m, planner=dict(m["planner"], safety=bad))
+        with pytest.raises(InputError, match="safety"):
+            planner_config(mm, art)
+    old = dict(m, planner={k: v for k, v in m["planner"].items() if k != "safety"})       # an artifact from before it
+    assert planner_config(old, art).selection.safety == SafetyConfig()
 
 
 def test_validate_runs_at_the_manifests_k_and_finds_its_dataset(art, smoke_run, tmp_path, capsys):

@@ -10,9 +10,11 @@ import torch
 from teacher.model import Normalizer
 from toolchain.planning.guidance import (GuidanceConfig, _pullback, agent_distances, closing_speed, collision_energy,
                                          desired_speed, energy_grad, fused_energy, guide, lam, speed_energy, speeds, weights)
+from toolchain.planning.safety import SafetyConfig, fallback_stop
 from toolchain.planning.scene import DT, SceneContext
-from toolchain.planning.selection import (FeasibilityLimits, SelectionConfig, _wrap, controlled_stop, make_feasible,
-                                          select)
+from toolchain.planning.selection import FeasibilityLimits, SelectionConfig, _wrap, make_feasible, select
+
+from tests.scenes import safety_fields
 
 # ---------------------------------------------------------------- the replaced implementations (oracles)
 
@@ -91,37 +93,6 @@ def _old_make_feasible(x, v0, lim):
     return out, valid, torch.where(finite, corr, torch.full_like(corr, float("inf")))
 
 
-def _old_controlled_stop(ctx, F, decel):
-    path = ctx.route_path
-    B, P, _ = path.shape
-    seg = torch.diff(path, dim=1)
-    seglen = seg.norm(dim=-1)
-    cum = torch.cat([torch.zeros(B, 1, dtype=path.dtype, device=path.device), seglen.cumsum(1)], 1)
-    nearest = path.norm(dim=-1).argmin(1)
-    s0 = cum.gather(1, nearest[:, None])[:, 0]
-    t = torch.arange(1, F + 1, dtype=path.dtype, device=path.device) * DT
-    v0 = ctx.ego_speed[:, None]
-    t_stop = (v0 / decel).clamp(min=1e-6)
-    tt = torch.minimum(t[None], t_stop)
-    s = v0 * tt - 0.5 * decel * tt**2
-    target = s0[:, None] + s
-    idx = torch.searchsorted(cum.contiguous(), target.contiguous()).clamp(1, P - 1)
-    a = cum.gather(1, idx - 1)
-    b = cum.gather(1, idx)
-    f = ((target - a) / (b - a).clamp(min=1e-6)).clamp(0, None)
-    pa = path.gather(1, (idx - 1)[..., None].expand(-1, -1, 2))
-    pb = path.gather(1, idx[..., None].expand(-1, -1, 2))
-    pts = pa + (pb - pa) * f[..., None]
-    start = path[torch.arange(B), nearest]
-    pts = pts - start[:, None] + 0.0
-    d = torch.diff(torch.cat([torch.zeros_like(pts[:, :1]), pts], 1), dim=1)
-    heading = torch.atan2(d[..., 1], d[..., 0])
-    heading = torch.where(d.norm(dim=-1) > 1e-4, heading, torch.zeros_like(heading))
-    for k in range(1, F):
-        heading[:, k] = torch.where(d[:, k].norm(dim=-1) > 1e-4, heading[:, k], heading[:, k - 1])
-    return torch.cat([pts, heading[..., None]], -1)
-
-
 # ---------------------------------------------------------------- fixtures
 
 
@@ -177,7 +148,7 @@ def _context(M, F, seed, N=5, dtype=torch.float64, near=None):
     ang = torch.cumsum(0.05 * r(M, P), 1)
     path = torch.cumsum(torch.stack([ang.cos(), ang.sin()], -1) * 4.0, 1) - torch.tensor([8.0, 0.0], dtype=dtype)
     return SceneContext(fut, valid, pos, vel, (8 + 3 * r(M)).clamp(min=0.0), limit, limit * 1.1,
-                        0.02 * r(M).abs(), (valid.sum(-1)).to(dtype), path, cap)
+                        0.02 * r(M).abs(), (valid.sum(-1)).to(dtype), path, cap, **safety_fields(M, N, dtype))
 
 
 def _rel_err(a, b):
@@ -308,32 +279,21 @@ def test_make_feasible_equals_the_loop_version(M, F, seed):
             assert a.dtype == b.dtype and torch.equal(a, b)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_controlled_stop_equals_the_loop_version(seed):
-    M, F = 7, 50
-    ctx = _context(M, F, seed, dtype=torch.float32)
-    ctx.ego_speed = torch.tensor([0.0, 0.5, 3.0, 8.0, 12.0, 25.0, 1e-5])
-    ctx.route_path[3, 5:8] = ctx.route_path[3, 5]                        # repeated path points
-    for decel in (3.0, 8.0):
-        new, old = controlled_stop(ctx, F, decel), _old_controlled_stop(ctx, F, decel)
-        assert torch.equal(new, old)
-    # the stop holds its last moving heading once stopped (not 0)
-    stop = controlled_stop(ctx, F, 3.0)
-    assert stop[2, -1, 2] != 0 and stop[2, -1, 2] == stop[2, -2, 2]
-
-
 def test_select_gather_picks_the_chosen_candidate():
     B, K, F = 3, 4, 20
     ctx = _context(B, F, 0, dtype=torch.float32)
     traj, valid, _ = make_feasible(_plans(B * K, F, 1, dtype=torch.float32), ctx.repeat(K).ego_speed, FeasibilityLimits())
     valid[K: 2 * K] = False                                               # scene 1: the fallback
-    sel = select(traj, valid, ctx.repeat(K), ctx, K, SelectionConfig())
+    sel = select(traj, valid, ctx, K, SelectionConfig())
+    stop, _ = fallback_stop(ctx, F, SafetyConfig())
     for b in range(B):
         c = int(sel["choice"][b])
         if b == 1:
-            assert c == -1 and torch.equal(sel["plan"][b], controlled_stop(ctx, F, 3.0)[b])
-        else:
-            assert torch.equal(sel["plan"][b], traj.view(B, K, F, 3)[b, c])
+            assert c == -1 and torch.equal(sel["plan"][b], stop[b])
+        elif c >= 0:
+            assert torch.equal(sel["plan"][b], sel["candidates"][b, c]) and bool(sel["valid"][b, c])
+            if c < K:                                                     # a sampled profile: the candidate itself
+                assert torch.equal(sel["plan"][b], traj.view(B, K, F, 3)[b, c])
 
 
 # ---------------------------------------------------------------- (d) one graph
@@ -369,8 +329,8 @@ def test_make_feasible_and_select_trace_into_one_graph():
     out_e = make_feasible(x, ctx_k.ego_speed, lim)
     assert all(torch.equal(a, b) for a, b in zip(out_c, out_e))
     traj, valid, _ = out_e
-    sel_c = _no_break_compile(lambda traj, valid: select(traj, valid, ctx_k, ctx, K, cfg))(traj, valid)
-    sel_e = select(traj, valid, ctx_k, ctx, K, cfg)
+    sel_c = _no_break_compile(lambda traj, valid: select(traj, valid, ctx, K, cfg))(traj, valid)
+    sel_e = select(traj, valid, ctx, K, cfg)
     assert torch.equal(sel_c["plan"], sel_e["plan"]) and torch.equal(sel_c["choice"], sel_e["choice"])
 
 

@@ -135,9 +135,11 @@ def test_a_profile_twice_as_slow_doubles_every_stage_and_denoise_dominates(tiny)
         assert base["stages"][s]["ms"] > 0
         assert twice["stages"][s]["ms"] == pytest.approx(2 * base["stages"][s]["ms"], rel=1e-3, abs=2e-4)
     assert twice["total_ms"] == pytest.approx(2 * base["total_ms"], rel=1e-4)
-    # 15 denoiser passes over 16 candidates against one encoder pass: denoising is most of the call
+    # 15 denoiser passes over 16 candidates against one encoder pass: denoising is the largest stage
+    # (no longer most of the call: the safety-first selection checks 7 x 16 candidates against the
+    # predicted agents and the lanes, and for this tiny model that is the next largest stage)
     st = base["stages"]
-    assert max(st, key=lambda k: st[k]["ms"]) == "denoise" and st["denoise"]["ms"] > 0.5 * base["total_ms"]
+    assert max(st, key=lambda k: st[k]["ms"]) == "denoise" and st["denoise"]["ms"] > 0.4 * base["total_ms"]
     assert st["denoise"]["ms"] > 5 * st["encoder"]["ms"]
 
 

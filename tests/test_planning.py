@@ -10,7 +10,10 @@ from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.planning.guidance import GuidanceConfig, collision_energy, lam, speeds, weights
 from toolchain.planning.planner import Planner, PlannerConfig
 from toolchain.planning.scene import SceneContext
-from toolchain.planning.selection import FeasibilityLimits, SelectionConfig, controlled_stop, make_feasible, select
+from toolchain.planning.safety import FALLBACK_KINDS, SafetyConfig, fallback_stop
+from toolchain.planning.selection import FeasibilityLimits, SelectionConfig, make_feasible, select
+
+from tests.scenes import safety_fields
 
 F = 50
 
@@ -34,7 +37,7 @@ def context(B=1, agent_xy=(30.0, 0.0), agent_v=(-5.0, 0.0), valid=True, ego_spee
     path = torch.stack([torch.linspace(0, 60, 20), torch.zeros(20)], -1)[None].expand(B, -1, -1)
     cap = torch.full((B, F), float("inf"))
     return SceneContext(fut, av, pos, vel, torch.full((B,), ego_speed), torch.full((B,), 13.9), torch.full((B,), 13.9),
-                        torch.zeros(B), torch.ones(B), path.clone(), cap)
+                        torch.zeros(B), torch.ones(B), path.clone(), cap, **safety_fields(B, N))
 
 
 def test_lambda_schedule():
@@ -174,14 +177,37 @@ def _check_feasible(plan, v0, lim=FeasibilityLimits()):
 
 
 def test_selection_falls_back_to_a_controlled_stop():
-    ctx = context(B=2)
+    ctx = context(B=2, valid=False)
     K = 3
     bad = torch.full((2 * K, F, 2), float("nan"))
     traj, valid, _ = make_feasible(bad, ctx.repeat(K).ego_speed, FeasibilityLimits())
-    sel = select(traj, valid, ctx.repeat(K), ctx, K, SelectionConfig())
+    sel = select(traj, valid, ctx, K, SelectionConfig())
     assert sel["fallback"].all() and (sel["choice"] == -1).all()
+    assert [FALLBACK_KINDS[int(k)] for k in sel["fallback_kind"]] == ["route", "route"]
     _check_feasible(sel["plan"], 10.0)
-    assert sel["plan"][:, -1, 0].max() < 10.0 ** 2 / (2 * 3.0) + 1e-3     # stops within v^2 / 2a
+    # nothing to stop behind: the comfortable 3 m/s^2 stop, within v^2 / 2a along the route (y = 0)
+    assert sel["plan"][:, -1, 0].max() < 10.0 ** 2 / (2 * 3.0) + 1e-3 and sel["plan"][..., 1].abs().max() < 1e-5
+
+
+def test_fallback_brakes_behind_the_conflict_on_the_route():
+    """A stopped car 40 m ahead on the route: the fallback stops behind it (gap: half lengths + 2 m)
+    at the gentlest deceleration that does, not the fixed 3 m/s^2; nearer, at 10 m/s, it has to
+    escalate beyond comfort (15 m ahead: 6.1 m/s^2, within the hard-braking limit)."""
+    cfg = SafetyConfig()
+    for ahead, lo, hi in ((40.0, 1.0, 3.0), (15.0, 3.0, 8.0)):
+        ctx = context(agent_xy=(ahead, 0.0), agent_v=(0.0, 0.0))
+        plan, kind = fallback_stop(ctx, F, cfg)
+        stop_at = ahead - 2.4 - 2.4 - 2.0
+        v = torch.cat([torch.full((1, 1), 10.0), speeds(plan[..., :2])], 1)
+        decel = -(torch.diff(v, dim=1) / 0.1).min().item()
+        assert lo - 1e-3 <= decel <= hi + 1e-3 and decel == pytest.approx(100 / (2 * stop_at), rel=0.02), (ahead, decel)
+        assert plan[0, -1, 0] <= stop_at + 1e-3, (ahead, plan[0, -1, 0])     # at 40 m the stop lies beyond 5 s
+        assert FALLBACK_KINDS[int(kind[0])] == "route"
+    # a scene whose route is not a lane: a straight stop, recorded as such, still finite
+    ctx = context(ego_speed=0.0)
+    ctx.route_ok = torch.zeros(1, dtype=torch.bool)
+    plan, kind = fallback_stop(ctx, F, cfg)
+    assert torch.isfinite(plan).all() and plan[..., :2].abs().max() < 1e-5 and FALLBACK_KINDS[int(kind[0])] == "straight"
 
 
 def test_selection_prefers_the_collision_free_candidate():
@@ -191,15 +217,56 @@ def test_selection_prefers_the_collision_free_candidate():
     around[:, :, 1] = 3.5 * torch.clamp(torch.arange(F) / 15.0, max=1.0)
     x = torch.cat([through, around])
     traj, valid, _ = make_feasible(x, torch.tensor([10.0, 10.0]), FeasibilityLimits())
-    sel = select(traj, valid, ctx.repeat(2), ctx, 2, SelectionConfig())
-    assert int(sel["choice"]) == 1
-    base = select(traj, valid, ctx.repeat(2), ctx, 2, SelectionConfig(mode="base"))
-    assert int(base["choice"]) == 0
+    sel = select(traj, valid, ctx, 2, SelectionConfig())
+    assert int(sel["choice"]) % 2 == 1              # the swerving path (under one of its speed profiles)
+    # base selection takes the first valid candidate: with the safety checks off that is the one
+    # through the parked car; with them on, that one is removed (the conflict), the swerve is first
+    off = SelectionConfig(mode="base", safety=SafetyConfig(enabled=False))
+    assert int(select(traj, valid, ctx, 2, off)["choice"]) == 0
+    base = select(traj, valid, ctx, 2, SelectionConfig(mode="base"))
+    assert int(base["choice"]) == 1 and bool(base["conflict"][0, 0]) and not bool(base["conflict"][0, 1])
 
 
-def test_controlled_stop_from_standstill_is_finite():
+def test_safety_removes_conflicts_and_keeps_a_slowed_variant():
+    """A slower leader 25 m ahead in the lane at 4 m/s: the sampled plan at 12 m/s would hit it
+    (removed), a braking variant of the same path stays; the chosen plan is that path slowed
+    (same lateral position), conflict-free against the prediction."""
+    ctx = context(agent_xy=(25.0, 0.0), agent_v=(4.0, 0.0), ego_speed=12.0)
+    x = straight(1, 12.0)
+    traj, valid, _ = make_feasible(x, torch.tensor([12.0]), FeasibilityLimits())
+    sel = select(traj, valid, ctx, 1, SelectionConfig())
+    V = len(SafetyConfig().profiles)
+    assert sel["candidates"].shape == (1, 1 + V, F, 3)
+    assert bool(sel["conflict"][0, 0]) and not bool(sel["valid"][0, 0]) and sel["valid"][0].any()
+    assert not bool(sel["fallback"][0]) and int(sel["choice"][0]) > 0
+    plan = sel["plan"][0]
+    assert plan[:, 1].abs().max() < 1e-4
+    gap = ctx.agents_future[0, 0, :, 0] - plan[:, 0]
+    assert gap.min() > 4.8, gap.min()
+
+
+def test_safety_removes_a_plan_that_leaves_the_lanes_or_runs_a_red_line():
+    # a lane 3.5 m wide: a plan drifting 4 m left leaves it; the straight one stays
+    ctx = context(valid=False)
+    for k, v in safety_fields(1, 2, half_width=1.75).items():
+        setattr(ctx, k, v)
+    drift = straight(1, 10.0)
+    drift[:, :, 1] = 4.0 * torch.clamp(torch.arange(F) / 30.0, max=1.0)
+    x = torch.cat([straight(1, 10.0), drift])
+    traj, valid, _ = make_feasible(x, torch.tensor([10.0, 10.0]), FeasibilityLimits())
+    sel = select(traj, valid, ctx, 2, SelectionConfig())
+    assert not bool(sel["conflict"][0, 0]) and bool(sel["conflict"][0, 1])
+    # a red stop line 30 m ahead: the 10 m/s plan (50 m in 5 s) runs it; a braking variant stops
+    ctx.stop_lines = torch.tensor([[[30.0, 0.0]]])
+    ctx.stop_ok = torch.ones(1, 1, dtype=torch.bool)
+    sel = select(traj[:1], valid[:1], ctx, 1, SelectionConfig())
+    assert bool(sel["conflict"][0, 0]) and not bool(sel["fallback"][0])
+    assert sel["plan"][0, :, 0].max() < 30.0 - 2.4 + 1e-3
+
+
+def test_fallback_from_standstill_is_finite():
     ctx = context(ego_speed=0.0)
-    stop = controlled_stop(ctx, F, 3.0)
+    stop, _ = fallback_stop(ctx, F, SafetyConfig())
     assert torch.isfinite(stop).all() and stop[..., :2].abs().max() < 1e-5
 
 
@@ -215,7 +282,7 @@ def test_planner_is_deterministic_and_finite(dataset_dir):
     p = Planner(m, NoiseSchedule(), PlannerConfig(num_candidates=4, sampler=SamplerSpec("ddim", 5)))
     o1, o2 = p.plan(b, seed=7), p.plan(b, seed=7)
     assert torch.equal(o1.plan, o2.plan) and torch.isfinite(o1.plan).all()
-    assert o1.plan.shape == (3, F, 3) and o1.candidates.shape == (3, 4, F, 3)
+    assert o1.plan.shape == (3, F, 3) and o1.candidates.shape == (3, 4 * (1 + len(SafetyConfig().profiles)), F, 3)
     o3 = p.plan(b, seed=8)
     assert not torch.equal(o1.raw, o3.raw)
 

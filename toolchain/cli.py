@@ -370,7 +370,7 @@ def cmd_pipeline(args) -> int:
 
 
 # ---- plan --------------------------------------------------------------------------------------------
-PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", "selection": "cost"}   # for --model
+PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", "selection": "cost", "safety": "on"}   # for --model
 
 
 def _engine(args, model, meta) -> str:
@@ -397,6 +397,7 @@ def _planner_from_args(args, model, meta):
     from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.planning.guidance import GuidanceConfig
     from toolchain.planning.planner import Planner, PlannerConfig
+    from toolchain.planning.safety import SafetyConfig
     from toolchain.planning.selection import SelectionConfig
 
     if meta.get("kind") == "sdd-deployable":
@@ -429,7 +430,9 @@ def _planner_from_args(args, model, meta):
                  else 1000 if opt["sampler"] == "ddpm" else 15)
         cfg = PlannerConfig(num_candidates=opt["candidates"],
                             sampler=SamplerSpec(opt["sampler"], steps, timesteps=tuple(stored) if use_stored else None),
-                            guidance=GuidanceConfig(mode=opt["guidance"]), selection=SelectionConfig(mode=opt["selection"]))
+                            guidance=GuidanceConfig(mode=opt["guidance"]),
+                            selection=SelectionConfig(mode=opt["selection"],
+                                                      safety=SafetyConfig(enabled=opt.get("safety", "on") == "on")))
         schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
     except (ValueError, TypeError) as e:
         raise InputError(None, str(e)) from None
@@ -446,7 +449,8 @@ def _artifact_defaults(args, artifacts) -> None:
         from quant.artifact import planner_section, read_manifest
 
         p = planner_section(read_manifest(artifacts[0]), Path(artifacts[0]) / "manifest.json")
-        args.planner_defaults = {k: p[k] for k in ("sampler", "steps", "candidates", "guidance", "selection", "timesteps")}
+        args.planner_defaults = dict({k: p[k] for k in ("sampler", "steps", "candidates", "guidance", "selection", "timesteps")},
+                                     safety="on" if p["safety"].enabled else "off")
 
 
 def _load_deployable(args, path):
@@ -461,7 +465,7 @@ def _load_deployable(args, path):
     model, manifest = load_artifact(path, int8_kernel=kernel, fp16=args.fp16, device=device)
     p = planner_section(manifest, Path(path) / "manifest.json")
     fixed = {"sampler": p["sampler"], "steps": p["steps"], "candidates": p["candidates"], "guidance": p["guidance"],
-             "selection": p["selection"]}
+             "selection": p["selection"], "safety": "on" if p["safety"].enabled else "off"}
     for key, value in fixed.items():
         given = getattr(args, key, None)
         if given is not None and given != value:
@@ -844,6 +848,10 @@ def _planner_args(p, sampler_note: str = "", guidance_note: str = "", selection_
     p.add_argument("--guidance", choices=("off", "fixed", "dynamic"), default=None, help="guidance (default dynamic)" + guidance_note + art)
     p.add_argument("--selection", choices=("cost", "base"), default=None,
                    help="cost-based selection (default) or the first valid candidate" + selection_note + art)
+    p.add_argument("--safety", choices=("on", "off"), default=None,
+                   help="safety-first selection (default on): every path also under braking / holding speed profiles, "
+                        "candidates predicted to collide, fail time-to-collision, leave the lanes or run a red line "
+                        "removed; off: only the kinematic feasibility (the ablation)" + art)
     p.add_argument("--engine", choices=("auto", "eager", "compile", "aoti"), default="auto",
                    help="how the planning call runs: auto (default: a deployable on the CPU its compiled AOTInductor runtime, "
                         "built once per artifact and host and cached; a checkpoint eager), eager (the reference), compile "

@@ -26,11 +26,12 @@ from toolchain.logformat import foxglove
 from toolchain.logformat.reader import read_log
 from toolchain.logformat.topics import PLAN_METADATA, PLAN_TOPICS, STYLES, schema_text
 from toolchain.planning.planner import Planner
+from toolchain.planning.safety import FALLBACK_KINDS
 from toolchain.progress import Progress
 
 
 def _to_cpu(out):
-    for f in ("plan", "candidates", "valid", "choice", "fallback", "raw"):
+    for f in ("plan", "candidates", "valid", "choice", "fallback", "raw", "fallback_kind"):
         setattr(out, f, getattr(out, f).cpu())
     out.cost = {k: v.cpu() for k, v in out.cost.items()}
     out.guidance_log = [{k: (v.cpu() if torch.is_tensor(v) else v) for k, v in s.items()} for s in out.guidance_log]
@@ -109,15 +110,20 @@ def plan_log(planner: Planner, features: dict, log_path: str | Path, out_path: s
                         speeds.append(float(np.linalg.norm(np.diff(np.vstack([[0, 0], plan[:, :2]]), axis=0), axis=1).mean() / 0.1))
                         put("/tf", t, foxglove.frame_transform(t, float(origin[0]), float(origin[1]), heading))
                         put("/viz/scene", t, foxglove.scene_update_from_log(t, log, fr))
+                        kind = FALLBACK_KINDS[int(out.fallback_kind[j])] if out.fallback_kind is not None else ("route" if fb else "none")
                         put("/plan/selected", t, {"timestamp_ns": t, "frame_id": "map", "style": style, "sampler": spec.kind,
-                                                  "steps": len(planner.make_sampler().timesteps), "fallback": fb, "dt": 0.1, "poses": poses})
+                                                  "steps": len(planner.make_sampler().timesteps), "fallback": fb,
+                                                  "fallback_kind": kind, "dt": 0.1, "poses": poses})
                         cands = []
-                        for k in range(out.candidates.shape[1]):
+                        K = planner.cfg.num_candidates
+                        for k in range(K):
                             cw = from_ego(out.candidates[j, k, :, :2].numpy().astype(np.float64), origin, heading)
                             ok = bool(out.valid[j, k])
                             cost = float(out.cost["total"][j, k]) if ok and np.isfinite(float(out.cost["total"][j, k])) else None
                             cands.append({"valid": ok, "cost": None if cost is None else round(cost, 5), "points": np.round(cw, 3).tolist()})
-                        put("/plan/candidates", t, {"timestamp_ns": t, "frame_id": "map", "chosen": int(out.choice[j]), "candidates": cands})
+                        c = int(out.choice[j])
+                        put("/plan/candidates", t, {"timestamp_ns": t, "frame_id": "map", "chosen": c % K if c >= 0 else -1,
+                                                    "profile": c // K if c >= 0 else -1, "candidates": cands})
                         steps = [{"t": int(s["t"]), "lambda": round(float(s["lambda"]), 5),
                                   **{k: round(float(s[k][j]), 6) for k in ("w_collision", "w_speed", "E_collision", "E_speed")
                                      if k in s}}          # guidance off measures nothing: t and lambda only

@@ -44,12 +44,16 @@ class PlannerConfig:
 @dataclass
 class PlanOutput:
     plan: torch.Tensor               # (B, F, 3) x, y, heading in the ego frame at t0
-    candidates: torch.Tensor         # (B, K, F, 3) after feasibility correction
-    valid: torch.Tensor              # (B, K)
+    candidates: torch.Tensor         # (B, C, F, 3) after feasibility correction; C = K (1 + V): index
+                                     # v K + k is sampled path k under speed profile v (0: its own)
+    valid: torch.Tensor              # (B, C) kinematically feasible and free of predicted conflicts
     choice: torch.Tensor             # (B,) chosen candidate, -1 when the fallback stop was used
     fallback: torch.Tensor           # (B,)
-    cost: dict[str, torch.Tensor]    # (B, K) each
+    cost: dict[str, torch.Tensor]    # (B, C) each
     raw: torch.Tensor                # (B, K, F, 2) the sampler's output before post-processing
+    fallback_kind: torch.Tensor | None = None   # (B,) index into safety.FALLBACK_KINDS (none / route / straight)
+    sampled_empty: torch.Tensor | None = None   # (B,) no sampled profile (v = 0) was valid: the set before the variants
+    conflict: torch.Tensor | None = None        # (B, C) a predicted at-fault conflict removed the candidate
     guidance_log: list[dict] = field(default_factory=list)   # per denoising step, values (B,) (means over K)
     trace: list[torch.Tensor] = field(default_factory=list)  # per step x0_hat (B, K, F, 2) in metres, if asked
 
@@ -143,8 +147,8 @@ class Planner:
         K = self.cfg.num_candidates
         raw = self.model.normalizer.traj_from_model(x)
         traj, valid, _ = make_feasible(raw, ctx_k.ego_speed, self.cfg.selection.limits)
-        sel = select(traj, valid, ctx_k, ctx, K, self.cfg.selection)
-        return raw, traj, valid, sel
+        sel = select(traj, valid, ctx, K, self.cfg.selection)
+        return raw, sel
 
     # ---- the call ----------------------------------------------------------------------------------
     @torch.no_grad()
@@ -186,9 +190,11 @@ class Planner:
                         **({} if means is None else {k: means[i, :, j] for j, k in enumerate(LOG_KEYS)}))
                    for i, t in enumerate(steps)]
         with stage("selection"):
-            raw, traj, valid, sel = f["selection"](x, ctx_k, ctx)
-            out = PlanOutput(plan=sel["plan"], candidates=traj.view(B, K, F, 3), valid=valid.view(B, K), choice=sel["choice"],
-                             fallback=sel["fallback"], cost=sel["cost"], raw=raw.view(B, K, F, 2), guidance_log=log, trace=trace)
+            raw, sel = f["selection"](x, ctx_k, ctx)
+            out = PlanOutput(plan=sel["plan"], candidates=sel["candidates"], valid=sel["valid"], choice=sel["choice"],
+                             fallback=sel["fallback"], cost=sel["cost"], raw=raw.view(B, K, F, 2), guidance_log=log,
+                             trace=trace, fallback_kind=sel["fallback_kind"], sampled_empty=sel["sampled_empty"],
+                             conflict=sel["conflict"])
         return out
 
 

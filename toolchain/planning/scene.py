@@ -29,6 +29,18 @@ class SceneContext:
     route_path: torch.Tensor      # (B, P, 2) a route centreline ahead (for the fallback stop)
     cap_x: torch.Tensor           # (B, F) farthest x the ego should reach at waypoint k: behind the
                                   # predicted leader (or a red/yellow stop line) by the style's gap; inf if none
+    ego_accel: torch.Tensor       # (B,) longitudinal acceleration at t0
+    agents_dir: torch.Tensor      # (B, N, 2) heading cos, sin at t0 (the prediction keeps it)
+    agents_half: torch.Tensor     # (B, N, 2) half length, half width
+    lane_pts: torch.Tensor        # (B, L*P, 2) lane centre points: the cells the drivable-area check uses
+    lane_dir: torch.Tensor        # (B, L*P, 2) lane direction there
+    lane_left: torch.Tensor       # (B, L*P) distance to the left boundary (along the left normal)
+    lane_right: torch.Tensor      # (B, L*P) distance to the right boundary
+    lane_half: torch.Tensor       # (B, L*P) half the cell's length along the lane
+    lane_ok: torch.Tensor         # (B, L*P)
+    stop_lines: torch.Tensor      # (B, G, 2) traffic-light stop lines
+    stop_ok: torch.Tensor         # (B, G) the light says stop: red, or yellow with 3 m/s^2 enough
+    route_ok: torch.Tensor        # (B,) route_path follows an on-route lane (else a straight line ahead)
 
     def repeat(self, k: int) -> "SceneContext":
         return SceneContext(**{f: getattr(self, f).repeat_interleave(k, dim=0) for f in self.__dataclass_fields__})
@@ -53,7 +65,46 @@ def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: i
     ego_speed = batch["ego_hist"][:, -1, 4].to(pos.dtype).clamp(min=0.0)
     headway = torch.tensor(STYLE_HEADWAY, dtype=pos.dtype, device=pos.device)[style.long()]
     cap = _leader_cap(batch, fut, valid, headway, ego_speed, future)
-    return SceneContext(fut, valid, pos, vel, ego_speed, limit, factor * limit, curv, density, path, cap)
+    last = agents[:, :, -1]
+    dirs = last[..., 2:4] / last[..., 2:4].norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    half = (last[..., 6:8] / 2).clamp(min=0.1)
+    lane = _lane_cells(batch)
+    stop_lines, stop_ok = _stop_lines(batch, ego_speed)
+    if "route_path" in batch:                       # the route centreline ahead, every 5 m (features)
+        path = batch["route_path"].to(pos.dtype)
+    route_ok = ((batch["lanes_attr"][..., 1] > 0.5) & batch["lanes_valid"]).any(-1)
+    return SceneContext(fut, valid, pos, vel, ego_speed, limit, factor * limit, curv, density, path, cap,
+                        batch["ego_hist"][:, -1, 5].to(pos.dtype), dirs, half, *lane, stop_lines, stop_ok, route_ok)
+
+
+def _lane_cells(batch) -> tuple[torch.Tensor, ...]:
+    """The lanes as cells around their centre points: (points, direction, left and right
+    half-widths, half-length along the lane, validity), flattened over lanes and points."""
+    lanes = batch["lanes"]                                      # (B, L, P, 8)
+    B, L, P, _ = lanes.shape
+    c, u = lanes[..., :2], lanes[..., 2:4]
+    u = u / u.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    n = torch.stack([-u[..., 1], u[..., 0]], -1)
+    left = ((lanes[..., 4:6] - c) * n).sum(-1).clamp(min=0.0)
+    right = ((c - lanes[..., 6:8]) * n).sum(-1).clamp(min=0.0)
+    seg = torch.diff(c, dim=2).norm(dim=-1)                      # (B, L, P-1)
+    before = torch.cat([seg[..., :1], seg], -1)
+    after = torch.cat([seg, seg[..., -1:]], -1)
+    half = 0.6 * torch.maximum(before, after)                    # cells overlap a little on curves
+    ok = batch["lanes_valid"][..., None].expand(B, L, P)
+    flat = lambda t: t.reshape(B, L * P, *t.shape[3:])          # noqa: E731
+    return flat(c), flat(u), flat(left), flat(right), flat(half), flat(ok)
+
+
+def _stop_lines(batch, ego_speed) -> tuple[torch.Tensor, torch.Tensor]:
+    lights = batch.get("lights")
+    if lights is None or "lights_valid" not in batch:
+        B = ego_speed.shape[0]
+        return ego_speed.new_zeros(B, 1, 2), torch.zeros(B, 1, dtype=torch.bool, device=ego_speed.device)
+    x = lights[..., 0]
+    red, yellow = lights[..., 2] > 0.5, lights[..., 3] > 0.5
+    stoppable = ego_speed[:, None] ** 2 / (2 * 3.0) < x
+    return lights[..., :2].to(ego_speed.dtype), batch["lights_valid"] & (x > 0) & (red | (yellow & stoppable))
 
 
 def _leader_cap(batch, fut, valid, headway, ego_speed, future) -> torch.Tensor:

@@ -6,12 +6,16 @@ the acceleration bounds step by step, the curvature to the steering limit and to
 bound at that speed; positions follow from the corrected speeds and headings. A candidate that is
 not finite, or moves more than `max_correction` metres when corrected, is dropped.
 
+Safety (toolchain/planning/safety.py): every feasible path also runs under V speed profiles
+(holding speed, braking), and a candidate predicted to come into at-fault conflict (boxes,
+time-to-collision, leaving the lanes, a red stop line) is removed before selection.
+
 Selection: J_sel = eta_col C_col + eta_spd C_spd + eta_comf C_comf, argmin over the valid set;
 C_col = mean over waypoints of sum_i exp(-d^2/sigma_d^2) plus a large penalty if any predicted
 agent comes within `collision_radius`; C_spd = mean ((v - v_desired(k))/v_limit)^2 (the guidance's traffic-aware benchmark); C_comf = the
 mean |acceleration|, |jerk| and |lateral acceleration| over the nuPlan comfort bounds. With no
-valid candidate the planner returns a controlled stop along the route (3 m/s^2, feasible by
-construction), so it always returns a finite, feasible trajectory.
+valid candidate the planner returns the fallback: along the route centreline, braking behind the
+nearest predicted conflict on it (safety.fallback_stop; finite and feasible by construction).
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from toolchain.planning.guidance import agent_distances, desired_speed, speeds
+from toolchain.planning.guidance import speeds
+from toolchain.planning.safety import (SafetyConfig, agent_conflict, arclength, fallback_stop, offroad_from,
+                                       red_line_crossed, retime, speed_profiles)
 from toolchain.planning.scene import DT, SceneContext
 
 SELECTION_MODES = ("cost", "base")
@@ -48,8 +54,8 @@ class SelectionConfig:
     sigma_d: float = 2.5
     collision_radius: float = 2.5  # m, centre distance counted as a collision with a predicted agent
     collision_penalty: float = 10.0
-    fallback_decel: float = 3.0   # m/s^2
     limits: FeasibilityLimits = FeasibilityLimits()
+    safety: SafetyConfig = SafetyConfig()
 
     def __post_init__(self):
         if self.mode not in SELECTION_MODES:
@@ -58,6 +64,7 @@ class SelectionConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["limits"] = self.limits.to_dict()
+        d["safety"] = self.safety.to_dict()
         return d
 
 
@@ -108,79 +115,70 @@ def make_feasible(x: torch.Tensor, v0: torch.Tensor, lim: FeasibilityLimits) -> 
 
 
 def costs(traj: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig) -> dict[str, torch.Tensor]:
-    """traj (M, F, 3) against a context repeated to M -> the three costs and J_sel (M,)."""
+    """traj (B, C, F, 3) against the scenes' context (B rows) -> the three costs and J_sel (B, C)."""
     xy = traj[..., :2]
-    d = agent_distances(xy, ctx)
-    near = torch.exp(-(d**2) / cfg.sigma_d**2).sum(1).mean(-1)
-    hit = (d.flatten(1).amin(-1) < cfg.collision_radius).to(xy.dtype)
+    d = (xy[:, :, None] - ctx.agents_future[:, None]).norm(dim=-1)                     # (B, C, N, F)
+    d = torch.where(ctx.agents_valid[:, None, :, None], d, torch.full_like(d, float("inf")))
+    near = torch.exp(-(d**2) / cfg.sigma_d**2).sum(2).mean(-1)
+    hit = (d.flatten(2).amin(-1) < cfg.collision_radius).to(xy.dtype)
     c_col = near + cfg.collision_penalty * hit
     v = speeds(xy)
-    c_spd = (((v - desired_speed(xy, ctx)) / ctx.speed_limit[:, None]) ** 2).mean(-1)
-    v_all = torch.cat([ctx.ego_speed[:, None], v], 1)
-    acc = torch.diff(v_all, dim=1) / DT
-    jerk = torch.diff(acc, dim=1) / DT
+    prev = torch.cat([torch.zeros_like(xy[..., :1, :]), xy[..., :-1, :]], -2)
+    room = ((ctx.cap_x[:, None] - prev[..., 0]) / DT).clamp(min=0.0)                   # desired_speed, per candidate
+    vd = torch.minimum(ctx.v_desired[:, None, None].expand_as(room), room)
+    limit = ctx.speed_limit[:, None, None]
+    c_spd = (((v - vd) / limit) ** 2).mean(-1)
+    v_all = torch.cat([ctx.ego_speed[:, None, None].expand(*v.shape[:2], 1), v], -1)
+    acc = torch.diff(v_all, dim=-1) / DT
+    jerk = torch.diff(acc, dim=-1) / DT
     heading = traj[..., 2]
-    yaw_rate = torch.diff(torch.cat([torch.zeros_like(heading[:, :1]), heading], 1), dim=1) / DT
+    yaw_rate = torch.diff(torch.cat([torch.zeros_like(heading[..., :1]), heading], -1), dim=-1) / DT
     lat = v * yaw_rate
     c_comf = acc.abs().mean(-1) / 4.0 + jerk.abs().mean(-1) / 8.37 + lat.abs().mean(-1) / 4.89
     j = cfg.eta_col * c_col + cfg.eta_spd * c_spd + cfg.eta_comf * c_comf
     return {"collision": c_col, "speed": c_spd, "comfort": c_comf, "total": j, "hit": hit}
 
 
-def controlled_stop(ctx: SceneContext, F: int, decel: float) -> torch.Tensor:
-    """(B, F, 3): decelerate from the current speed along the route centreline (feasible by construction)."""
-    path = ctx.route_path                                   # (B, P, 2)
-    B, P, _ = path.shape
-    # start the path at its point nearest the ego, keep what lies ahead
-    seg = torch.diff(path, dim=1)
-    seglen = seg.norm(dim=-1)
-    cum = torch.cat([torch.zeros(B, 1, dtype=path.dtype, device=path.device), seglen.cumsum(1)], 1)
-    nearest = path.norm(dim=-1).argmin(1)
-    s0 = cum.gather(1, nearest[:, None])[:, 0]
-    t = torch.arange(1, F + 1, dtype=path.dtype, device=path.device) * DT
-    v0 = ctx.ego_speed[:, None]
-    t_stop = (v0 / decel).clamp(min=1e-6)
-    tt = torch.minimum(t[None], t_stop)
-    s = v0 * tt - 0.5 * decel * tt**2                       # arc length travelled
-    target = s0[:, None] + s
-    # arc-length interpolation, extended straight beyond the path's end
-    idx = torch.searchsorted(cum.contiguous(), target.contiguous()).clamp(1, P - 1)
-    a = cum.gather(1, idx - 1)
-    b = cum.gather(1, idx)
-    f = ((target - a) / (b - a).clamp(min=1e-6)).clamp(0, None)
-    pa = path.gather(1, (idx - 1)[..., None].expand(-1, -1, 2))
-    pb = path.gather(1, idx[..., None].expand(-1, -1, 2))
-    pts = pa + (pb - pa) * f[..., None]
-    # offset so the stop starts at the ego (the path may pass beside it)
-    start = path.gather(1, nearest[:, None, None].expand(-1, 1, 2))[:, 0]
-    pts = pts - start[:, None] + 0.0
-    d = torch.diff(torch.cat([torch.zeros_like(pts[:, :1]), pts], 1), dim=1)
-    heading = torch.atan2(d[..., 1], d[..., 0])
-    moving = d.norm(dim=-1) > 1e-4
-    heading = torch.where(moving, heading, torch.zeros_like(heading))
-    # headings of a stopped vehicle keep the last moving value (0 before the first): the heading at
-    # the last moving waypoint at or before k
-    k = torch.arange(F, device=path.device).expand(B, F)
-    last = torch.where(moving, k, torch.zeros_like(k)).cummax(1).values
-    heading = heading.gather(1, last)
-    return torch.cat([pts, heading[..., None]], -1)
+def candidate_set(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig):
+    """The K feasible sampled paths (B, K, F, 3) -> every candidate (B, C, F, 3), C = K (1 + V):
+    index v K + k is path k under speed profile v (v = 0: the sampler's own profile), and which of
+    them are kinematically valid and free of predicted at-fault conflicts (B, C)."""
+    B, K, F, _ = traj.shape
+    sc = cfg.safety
+    if not sc.enabled:
+        return traj, valid, torch.zeros_like(valid)
+    prof = speed_profiles(ctx.ego_speed, ctx.ego_accel, ctx.v_desired.clamp(max=cfg.limits.v_max), F, sc)
+    V = prof.shape[1]
+    variants = retime(traj, prof)                                                        # (B, V, K, F, 3)
+    cand = torch.cat([traj[:, None], variants], 1).reshape(B, (1 + V) * K, F, 3)
+    ok = valid.repeat(1, 1 + V)
+    v = speeds(cand[..., :2])
+    s_off = offroad_from(traj, ctx, sc).repeat(1, 1 + V)                                 # (B, C)
+    reach = arclength(cand)[..., -1]
+    conflict = agent_conflict(cand, v, ctx, sc) | red_line_crossed(cand, ctx.ego_speed, ctx, sc) | (reach >= s_off)
+    return cand, ok & ~conflict, conflict
 
 
-def select(traj: torch.Tensor, valid: torch.Tensor, ctx_rep: SceneContext, ctx: SceneContext, K: int,
+def select(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, K: int,
            cfg: SelectionConfig) -> dict[str, torch.Tensor]:
-    """traj (B*K, F, 3), valid (B*K,) -> the chosen plan per scene, with costs and the fallback flag."""
+    """traj (B*K, F, 3), valid (B*K,) after make_feasible -> the chosen plan per scene: the
+    candidate set (candidate_set), J_sel over its conflict-free members (or the first of them:
+    base mode), the fallback stop when none is left; with the candidates, costs and flags."""
     M, F, _ = traj.shape
     B = M // K
-    c = costs(traj, ctx_rep, cfg)
-    total = torch.where(valid, c["total"], torch.full_like(c["total"], float("inf"))).view(B, K)
+    cand, ok, conflict = candidate_set(traj.view(B, K, F, 3), valid.view(B, K), ctx, cfg)
+    C = cand.shape[1]
+    c = costs(cand, ctx, cfg)
+    total = torch.where(ok, c["total"], torch.full_like(c["total"], float("inf")))
     if cfg.mode == "cost":
         choice = total.argmin(1)
     else:  # base: the first valid candidate, no cost-based choice
-        idx = torch.arange(K, device=traj.device).expand(B, K)
-        choice = torch.where(valid.view(B, K), idx, torch.full_like(idx, K)).amin(1).clamp(max=K - 1)
-    any_valid = valid.view(B, K).any(1)
-    chosen = traj.view(B, K, F, 3).gather(1, choice[:, None, None, None].expand(B, 1, F, 3))[:, 0]
-    stop = controlled_stop(ctx, F, cfg.fallback_decel)
+        idx = torch.arange(C, device=traj.device).expand(B, C)
+        choice = torch.where(ok, idx, torch.full_like(idx, C)).amin(1).clamp(max=C - 1)
+    any_valid = ok.any(1)
+    chosen = cand.gather(1, choice[:, None, None, None].expand(B, 1, F, 3))[:, 0]
+    stop, kind = fallback_stop(ctx, F, cfg.safety)
     plan = torch.where(any_valid[:, None, None], chosen, stop)
     return {"plan": plan, "choice": torch.where(any_valid, choice, torch.full_like(choice, -1)), "fallback": ~any_valid,
-            "cost": {k: v.view(B, K) for k, v in c.items()}}
+            "fallback_kind": torch.where(any_valid, torch.zeros_like(kind), kind),
+            "sampled_empty": ~ok[:, :K].any(1), "candidates": cand, "valid": ok, "conflict": conflict, "cost": c}

@@ -32,8 +32,9 @@ def plan_layer(planner, batch: dict, style: int, seed: int, label: str, color) -
     planner's output."""
     out = planner.plan(batch, style=torch.tensor([style], device=batch["ego_hist"].device), seed=seed)
     plan = out.plan[0].detach().cpu().numpy().astype(np.float64)
-    cand = out.candidates[0].detach().cpu().numpy().astype(np.float64)
-    valid = out.valid[0].detach().cpu().numpy()
+    K = out.raw.shape[1]                         # the sampled paths under their own speed profiles
+    cand = out.candidates[0, :K].detach().cpu().numpy().astype(np.float64)
+    valid = out.valid[0, :K].detach().cpu().numpy()
     return Layer(label, color, plan=plan, candidates=cand, valid=valid), out
 
 

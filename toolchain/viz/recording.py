@@ -178,8 +178,9 @@ def record_planning(path: str | Path, log, features, planners: dict, style: str,
                     acc = {s: sum(v) * 1e3 for s, v in secs.items()}
                     color = model_rgb(n, mi)
                     plan = out.plan[0].detach().cpu().double().numpy()
-                    cands = out.candidates[0].detach().cpu().double().numpy()
-                    valid = out.valid[0].cpu().numpy()
+                    K = out.raw.shape[1]                 # the sampled paths under their own profiles
+                    cands = out.candidates[0, :K].detach().cpu().double().numpy()
+                    valid = out.valid[0, :K].cpu().numpy()
                     pw = from_ego(plan[:, :2], origin, heading)
                     plans[n] = pw
                     rec.log(f"world/{n}/plan", rr.LineStrips3D([_xyz(np.vstack([origin, pw]), 0.15)], colors=color,
