@@ -126,6 +126,12 @@ def retime(traj: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     return along(path, head, s[:, :, None].expand(B, V, K, F))
 
 
+def must_stop(ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
+    """(B, G) stop lines the ego must stop at (ctx.stop_ok) and still can at the hard-braking limit."""
+    v0 = ctx.ego_speed
+    return ctx.stop_ok & ((v0[:, None] ** 2 / (2 * cfg.max_decel)) < ctx.stop_lines[..., 0] - cfg.ego_length / 2)
+
+
 # ---- conflicts ---------------------------------------------------------------------------------
 def _overlap(rel, ce, se, ca, sa, le, we, la, wa) -> torch.Tensor:
     """Separating-axis test of two oriented rectangles: rel = agent centre - ego centre, (ce, se)
@@ -147,16 +153,22 @@ def _ahead(rel, ce, se, ego_length) -> torch.Tensor:
     return rel[..., 0] * ce + rel[..., 1] * se > -ego_length / 4
 
 
-def agent_conflict(traj: torch.Tensor, v: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
-    """traj (B, C, F, 3), its speeds v (B, C, F) -> (B, C) a predicted at-fault collision or
-    time-to-collision violation with one of the `agents_checked` nearest predicted agents."""
+def agent_distances(traj: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+    """(B, C, F, >=2) candidates -> (B, C, N, F) centre distances to the predicted agents, inf for
+    invalid agents (what the conflict check and J_sel's collision cost both read)."""
+    d = (traj[:, :, None, :, :2] - ctx.agents_future[:, None]).norm(dim=-1)
+    return torch.where(ctx.agents_valid[:, None, :, None], d, torch.full_like(d, float("inf")))
+
+
+def agent_conflict(traj: torch.Tensor, v: torch.Tensor, d: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
+    """traj (B, C, F, 3), its speeds v (B, C, F) and agent_distances d -> (B, C) a predicted
+    at-fault collision or time-to-collision violation with one of the `agents_checked` nearest
+    predicted agents."""
     B, C, F, _ = traj.shape
     N = ctx.agents_pos.shape[1]
     A = min(cfg.agents_checked, N)
     xy = traj[..., :2]
-    d = (xy[:, :, None] - ctx.agents_future[:, None]).norm(dim=-1)                   # (B, C, N, F)
     reach = d.amin(-1) - ctx.agents_half.norm(dim=-1)[:, None]
-    reach = torch.where(ctx.agents_valid[:, None], reach, torch.full_like(reach, float("inf")))
     near, idx = torch.topk(reach, A, dim=-1, largest=False)                            # (B, C, A)
     use = torch.isfinite(near)
     pos = ctx.agents_pos[:, None].expand(B, C, N, 2).gather(2, idx[..., None].expand(B, C, A, 2))
@@ -236,12 +248,11 @@ def offroad_from(traj: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> to
     return torch.where(now[:, None], torch.full_like(first, float("inf")), first)
 
 
-def red_line_crossed(traj: torch.Tensor, v0: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
+def red_line_crossed(traj: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
     """traj (B, C, F, 3) -> (B, C): the ego's front passes a stop line it must and can still stop
     for (red, or yellow when 3 m/s^2 suffices: the scene context's rule) within 2 m of its path."""
     line = ctx.stop_lines                                                               # (B, G, 2)
-    stoppable = (v0[:, None] ** 2 / (2 * cfg.max_decel)) < line[..., 0] - cfg.ego_length / 2
-    must = ctx.stop_ok & stoppable                                                      # (B, G)
+    must = must_stop(ctx, cfg)                                                          # (B, G)
     rel = line[:, None, :, None] - traj[:, :, None, :, :2]                              # (B, C, G, F, 2)
     c, s = torch.cos(traj[..., 2])[:, :, None], torch.sin(traj[..., 2])[:, :, None]
     lon = rel[..., 0] * c + rel[..., 1] * s
@@ -281,7 +292,7 @@ def fallback_stop(ctx: SceneContext, F: int, cfg: SafetyConfig) -> tuple[torch.T
     s_stop = torch.where(block, s_a - gap, torch.full_like(s_a, float("inf"))).flatten(1).amin(-1)
     s_l, l_l = _project(ctx.stop_lines, path)
     v0 = ctx.ego_speed
-    must = ctx.stop_ok & ((v0[:, None] ** 2 / (2 * cfg.max_decel)) < ctx.stop_lines[..., 0] - cfg.ego_length / 2)
+    must = must_stop(ctx, cfg)
     line = torch.where(must & (l_l < 2.0), s_l - cfg.ego_length / 2 - 0.5, torch.full_like(s_l, float("inf"))).amin(-1)
     s_stop = torch.minimum(s_stop, line)
     need = v0**2 / (2 * s_stop.clamp(min=0.05))

@@ -64,12 +64,12 @@ def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: i
     curv, path = _route_geometry(batch)
     ego_speed = batch["ego_hist"][:, -1, 4].to(pos.dtype).clamp(min=0.0)
     headway = torch.tensor(STYLE_HEADWAY, dtype=pos.dtype, device=pos.device)[style.long()]
-    cap = _leader_cap(batch, fut, valid, headway, ego_speed, future)
+    stop_lines, stop_ok = _stop_lines(batch, ego_speed)
+    cap = _leader_cap(batch, fut, valid, headway, future, stop_lines, stop_ok)
     last = agents[:, :, -1]
     dirs = last[..., 2:4] / last[..., 2:4].norm(dim=-1, keepdim=True).clamp(min=1e-6)
     half = (last[..., 6:8] / 2).clamp(min=0.1)
     lane = _lane_cells(batch)
-    stop_lines, stop_ok = _stop_lines(batch, ego_speed)
     if "route_path" in batch:                       # the route centreline ahead, every 5 m (features)
         path = batch["route_path"].to(pos.dtype)
     route_ok = ((batch["lanes_attr"][..., 1] > 0.5) & batch["lanes_valid"]).any(-1)
@@ -97,6 +97,8 @@ def _lane_cells(batch) -> tuple[torch.Tensor, ...]:
 
 
 def _stop_lines(batch, ego_speed) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, G, 2) stop lines and (B, G) whether the light says stop: ahead, red, or yellow where
+    3 m/s^2 suffices (one dummy invalid line when the batch has no lights)."""
     lights = batch.get("lights")
     if lights is None or "lights_valid" not in batch:
         B = ego_speed.shape[0]
@@ -107,7 +109,7 @@ def _stop_lines(batch, ego_speed) -> tuple[torch.Tensor, torch.Tensor]:
     return lights[..., :2].to(ego_speed.dtype), batch["lights_valid"] & (x > 0) & (red | (yellow & stoppable))
 
 
-def _leader_cap(batch, fut, valid, headway, ego_speed, future) -> torch.Tensor:
+def _leader_cap(batch, fut, valid, headway, future, lines, stop) -> torch.Tensor:
     """(B, F) position limit along x from the nearest predicted agent in the ego's corridor ahead,
     and from a red (or stoppable yellow) light's stop line in the corridor."""
     agents = batch["agents"]
@@ -116,12 +118,9 @@ def _leader_cap(batch, fut, valid, headway, ego_speed, future) -> torch.Tensor:
     in_corr = (fut[..., 1].abs() < CORRIDOR) & (fut[..., 0] > 0) & valid[..., None]
     gap_needed = length[..., None] / 2 + EGO_LENGTH / 2 + STANDSTILL_GAP + headway[:, None, None] * v_lead[..., None]
     cap_agents = torch.where(in_corr, fut[..., 0] - gap_needed, torch.full_like(fut[..., 0], float("inf"))).amin(1)
-    lights = batch.get("lights")
-    if lights is not None and "lights_valid" in batch:
-        x, y = lights[..., 0], lights[..., 1]
-        red, yellow = lights[..., 2] > 0.5, lights[..., 3] > 0.5
-        stoppable = ego_speed[:, None] ** 2 / (2 * 3.0) < x                         # yellow: stop if 3 m/s^2 suffices
-        stop = batch["lights_valid"] & (x > 0) & (y.abs() < CORRIDOR) & (red | (yellow & stoppable))
+    if batch.get("lights") is not None and "lights_valid" in batch:
+        x = lines[..., 0]
+        stop = stop & (lines[..., 1].abs() < CORRIDOR)
         line = torch.where(stop, x - EGO_LENGTH / 2 - 0.5, torch.full_like(x, float("inf"))).amin(-1)
         cap_agents = torch.minimum(cap_agents, line[:, None].expand(-1, future))
     return cap_agents

@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass
 import torch
 
 from toolchain.planning.guidance import speeds
-from toolchain.planning.safety import (SafetyConfig, agent_conflict, arclength, fallback_stop, offroad_from,
-                                       red_line_crossed, retime, speed_profiles)
+from toolchain.planning.safety import (SafetyConfig, agent_conflict, agent_distances, arclength, fallback_stop,
+                                       offroad_from, red_line_crossed, retime, speed_profiles)
 from toolchain.planning.scene import DT, SceneContext
 
 SELECTION_MODES = ("cost", "base")
@@ -114,11 +114,11 @@ def make_feasible(x: torch.Tensor, v0: torch.Tensor, lim: FeasibilityLimits) -> 
     return out, valid, torch.where(finite, corr, torch.full_like(corr, float("inf")))
 
 
-def costs(traj: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig) -> dict[str, torch.Tensor]:
-    """traj (B, C, F, 3) against the scenes' context (B rows) -> the three costs and J_sel (B, C)."""
+def costs(traj: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig, d: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """traj (B, C, F, 3) against the scenes' context (B rows) -> the three costs and J_sel (B, C);
+    d: the candidates' agent_distances when already computed."""
     xy = traj[..., :2]
-    d = (xy[:, :, None] - ctx.agents_future[:, None]).norm(dim=-1)                     # (B, C, N, F)
-    d = torch.where(ctx.agents_valid[:, None, :, None], d, torch.full_like(d, float("inf")))
+    d = agent_distances(traj, ctx) if d is None else d                                   # (B, C, N, F)
     near = torch.exp(-(d**2) / cfg.sigma_d**2).sum(2).mean(-1)
     hit = (d.flatten(2).amin(-1) < cfg.collision_radius).to(xy.dtype)
     c_col = near + cfg.collision_penalty * hit
@@ -142,11 +142,12 @@ def costs(traj: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig) -> dict[s
 def candidate_set(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig):
     """The K feasible sampled paths (B, K, F, 3) -> every candidate (B, C, F, 3), C = K (1 + V):
     index v K + k is path k under speed profile v (v = 0: the sampler's own profile), and which of
-    them are kinematically valid and free of predicted at-fault conflicts (B, C)."""
+    them are kinematically valid and free of predicted at-fault conflicts (B, C), which conflict,
+    and their agent_distances (B, C, N, F)."""
     B, K, F, _ = traj.shape
     sc = cfg.safety
     if not sc.enabled:
-        return traj, valid, torch.zeros_like(valid)
+        return traj, valid, torch.zeros_like(valid), agent_distances(traj, ctx)
     prof = speed_profiles(ctx.ego_speed, ctx.ego_accel, ctx.v_desired.clamp(max=cfg.limits.v_max), F, sc)
     V = prof.shape[1]
     variants = retime(traj, prof)                                                        # (B, V, K, F, 3)
@@ -155,8 +156,9 @@ def candidate_set(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, cf
     v = speeds(cand[..., :2])
     s_off = offroad_from(traj, ctx, sc).repeat(1, 1 + V)                                 # (B, C)
     reach = arclength(cand)[..., -1]
-    conflict = agent_conflict(cand, v, ctx, sc) | red_line_crossed(cand, ctx.ego_speed, ctx, sc) | (reach >= s_off)
-    return cand, ok & ~conflict, conflict
+    d = agent_distances(cand, ctx)
+    conflict = agent_conflict(cand, v, d, ctx, sc) | red_line_crossed(cand, ctx, sc) | (reach >= s_off)
+    return cand, ok & ~conflict, conflict, d
 
 
 def select(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, K: int,
@@ -166,9 +168,9 @@ def select(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, K: int,
     base mode), the fallback stop when none is left; with the candidates, costs and flags."""
     M, F, _ = traj.shape
     B = M // K
-    cand, ok, conflict = candidate_set(traj.view(B, K, F, 3), valid.view(B, K), ctx, cfg)
+    cand, ok, conflict, d = candidate_set(traj.view(B, K, F, 3), valid.view(B, K), ctx, cfg)
     C = cand.shape[1]
-    c = costs(cand, ctx, cfg)
+    c = costs(cand, ctx, cfg, d)
     total = torch.where(ok, c["total"], torch.full_like(c["total"], float("inf")))
     if cfg.mode == "cost":
         choice = total.argmin(1)
