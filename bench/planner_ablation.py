@@ -20,6 +20,8 @@ import json
 import sys
 from pathlib import Path
 
+from toolchain.evaluation.baselines import SDDPlannerAdapter
+
 VARIANTS = {
     "full": {},
     "no-safety": {"safety": False},
@@ -33,18 +35,15 @@ VARIANTS = {
 }
 
 
-class StatsAdapter:
+class StatsAdapter(SDDPlannerAdapter):
     """SDDPlannerAdapter that also counts fallbacks and scenes whose sampled set was empty."""
 
     def __init__(self, planner):
-        self.planner = planner
-        self.device = next(iter(planner.model.parameters())).device
+        super().__init__(planner)
         self.n = self.fallback = self.sampled_empty = 0
-        self.route = 0
 
     def plan(self, batch, style=None, seed: int = 0):
-        b = {k: v.to(self.device) for k, v in batch.items()}
-        out = self.planner.plan(b, style=None if style is None else style.to(self.device), seed=seed)
+        out = self.plan_output(batch, style, seed)
         self.n += int(out.plan.shape[0])
         self.fallback += int(out.fallback.sum())
         if out.sampled_empty is not None:

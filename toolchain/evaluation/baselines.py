@@ -158,7 +158,10 @@ class SDDPlannerAdapter:
         self.name = name
         self.device = next(iter(planner.model.parameters())).device
 
-    def plan(self, batch, style=None, seed: int = 0) -> torch.Tensor:
+    def plan_output(self, batch, style=None, seed: int = 0):
+        """The planner's whole PlanOutput for a batch on the host (moved to the model's device)."""
         b = {k: v.to(self.device) for k, v in batch.items()}
-        out = self.planner.plan(b, style=None if style is None else style.to(self.device), seed=seed)
-        return out.plan.double().cpu()
+        return self.planner.plan(b, style=None if style is None else style.to(self.device), seed=seed)
+
+    def plan(self, batch, style=None, seed: int = 0) -> torch.Tensor:
+        return self.plan_output(batch, style, seed).plan.double().cpu()

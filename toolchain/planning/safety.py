@@ -230,14 +230,15 @@ def offroad_from(traj: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> to
     B, K, F, _ = traj.shape
     stride = cfg.dac_stride
     wp = traj[:, :, stride - 1::stride]                                                 # (B, K, W, 3)
-    s_wp = arclength(traj)[:, :, stride - 1::stride]
+    s_path = arclength(traj)
+    s_wp = s_path[:, :, stride - 1::stride]
     # the straight extension past the path's end, for variants that go farther than it
     ext_d = torch.tensor([4.0, 8.0, 16.0, 32.0], dtype=traj.dtype, device=traj.device)
     last = traj[:, :, -1]
     ext = torch.stack([last[..., None, 0] + torch.cos(last[..., None, 2]) * ext_d,
                        last[..., None, 1] + torch.sin(last[..., None, 2]) * ext_d,
                        last[..., None, 2].expand(B, K, len(ext_d))], -1)
-    s_all = torch.cat([s_wp, arclength(traj)[:, :, -1:] + ext_d], -1)                   # (B, K, W + E)
+    s_all = torch.cat([s_wp, s_path[:, :, -1:] + ext_d], -1)                   # (B, K, W + E)
     poses = torch.cat([wp, ext], 2)
     W = poses.shape[2]
     cq = corners(poses, cfg.ego_length, cfg.ego_width).reshape(B, K * W * 4, 2)
