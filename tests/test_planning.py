@@ -299,3 +299,51 @@ def test_benchmark_speed_respects_a_stopped_leader():
     vd = desired_speed(x, ctx)
     assert vd[0, 0] <= (12.0 - 4.5 / 2 - 4.8 / 2 - 2.0) / 0.1 + 1e-4
     assert vd[0, -1] == 0.0                                    # by the end it must have stopped behind it
+
+
+def test_an_agent_closing_from_behind_is_no_hard_conflict():
+    """A faster car 20 m behind in the ego's lane (16 vs 10 m/s) is predicted to run into the ego:
+    the evaluation's at-fault rule would not blame the ego (it is hit from behind), and braking
+    cannot avoid it, so it removes no candidate and the fallback does not stop for it; J_sel's
+    collision cost still prefers the candidate that stays ahead of it (the faster profile)."""
+    ctx = context(agent_xy=(-20.0, 0.0), agent_v=(16.0, 0.0), ego_speed=10.0)
+    traj, valid, _ = make_feasible(straight(1, 10.0), torch.tensor([10.0]), FeasibilityLimits())
+    sel = select(traj, valid, ctx, 1, SelectionConfig())
+    assert not sel["conflict"].any() and not bool(sel["fallback"][0])
+    speed = lambda i: float(speeds(sel["candidates"][0, i, :, :2]).mean())   # noqa: E731
+    assert speed(int(sel["choice"][0])) >= max(speed(i) for i in range(sel["candidates"].shape[1])) - 1e-3
+    stop, _ = fallback_stop(ctx, F, SafetyConfig())
+    assert stop[0, -1, 0] == pytest.approx(10.0 ** 2 / (2 * 3.0), abs=0.05)   # the comfortable stop: nothing ahead
+    # the same car ahead of the ego's rear quarter (beside it, 1 m behind its centre) still counts
+    ctx = context(agent_xy=(-1.0, 0.0), agent_v=(16.0, 0.0), ego_speed=10.0)
+    assert select(traj, valid, ctx, 1, SelectionConfig())["conflict"][0, 0]
+
+
+def test_benchmark_speed_ignores_a_car_closing_from_behind():
+    from toolchain.planning.scene import scene_context
+
+    b = _batch(agent_x=-15.0, agent_v=20.0)                   # faster, behind: not a leader
+    b["ego_hist"][:, -1, 4] = 10.0
+    ctx = scene_context(b, torch.tensor([1]), F)
+    assert torch.isinf(ctx.cap_x).all()
+    b = _batch(agent_x=15.0, agent_v=5.0)                     # slower, ahead: a leader
+    assert torch.isfinite(scene_context(b, torch.tensor([1]), F).cap_x).all()
+
+
+@pytest.mark.parametrize("use", ["correct", "fallback"])
+def test_variant_use_keeps_the_sampled_profile_while_it_is_valid(use):
+    """variant_use = correct / fallback (the ablation of the speed-profile variants): a valid
+    sampled profile is chosen over its variants; a conflicting one is still replaced by a slowed
+    variant of its path rather than the fallback."""
+    import dataclasses
+    cfg = SelectionConfig(safety=dataclasses.replace(SafetyConfig(), variant_use=use))
+    free = context(valid=False, ego_speed=12.0)
+    x = straight(1, 12.0)
+    x[:, :, 0] += 0.02 * torch.sin(torch.arange(F, dtype=torch.float32))       # a sampled profile with some jerk
+    traj, valid, _ = make_feasible(x, torch.tensor([12.0]), FeasibilityLimits())
+    assert int(select(traj, valid, free, 1, cfg)["choice"][0]) == 0
+    lead = context(agent_xy=(25.0, 0.0), agent_v=(4.0, 0.0), ego_speed=12.0)
+    sel = select(traj, valid, lead, 1, cfg)
+    assert int(sel["choice"][0]) > 0 and not bool(sel["fallback"][0])
+    with pytest.raises(ValueError):
+        SafetyConfig(variant_use="sometimes")

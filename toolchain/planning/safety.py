@@ -16,6 +16,11 @@ constant-velocity predictions (the planner never sees logged futures):
                 left / right boundary, the features' lanes) by more than nuPlan's 0.3 m tolerance
     red line    the ego's front passes a red (or stoppable yellow) light's stop line in its corridor
                 that it could still stop for at the hard-braking limit
+A collision is judged at the first overlap, as the evaluation judges it: an agent predicted to
+first touch the ego from behind (behind its rear quarter) is no hard conflict, at that step or any
+later one or projection (braking cannot avoid it; J_sel's collision cost still prefers the
+candidates that stay ahead of it), and an agent behind the ego's rear quarter at t0 is neither a
+leader nor something the fallback stops for.
 
 Speed-profile variants: every sampled path is re-timed along its own arclength with a constant
 target acceleration (+1 m/s^2 up to the style's benchmark speed, hold speed, and braking at 1 to 5 m/s^2 by default) reached from the ego's
@@ -38,6 +43,7 @@ import torch
 from toolchain.planning.scene import DT, STANDSTILL_GAP, SceneContext
 
 FALLBACK_KINDS = ("none", "route", "straight")   # PlanOutput.fallback_kind indexes this
+VARIANT_USES = ("all", "correct", "fallback")
 
 
 @dataclass(frozen=True)
@@ -58,8 +64,13 @@ class SafetyConfig:
     min_decel: float = 1.0        # m/s^2: the fallback's gentlest stop
     comfort_decel: float = 3.0
     max_decel: float = 8.0
+    variant_use: str = "all"      # which speed-profile variants J_sel may choose: all | correct (a path's
+                                  # variants only when its own profile conflicts) | fallback (only when no
+                                  # sampled profile is valid)
 
     def __post_init__(self):
+        if self.variant_use not in VARIANT_USES:
+            raise ValueError(f"variant_use must be one of {VARIANT_USES}, got {self.variant_use!r}")
         if any(not (-10.0 <= a <= 4.0) for a in self.profiles):
             raise ValueError("speed-profile accelerations must lie in [-10, 4] m/s^2")
         if self.jerk <= 0 or self.agents_checked < 1 or self.dac_stride < 1:
@@ -183,6 +194,7 @@ def agent_conflict(traj: torch.Tensor, v: torch.Tensor, d: torch.Tensor, ctx: Sc
     moving = (v > cfg.stopped_speed)[:, :, None]
     k = torch.arange(1, F + 1, dtype=traj.dtype, device=traj.device)
     hit = torch.zeros(B, C, dtype=torch.bool, device=traj.device)
+    rear = torch.zeros(B, C, A, dtype=torch.bool, device=traj.device)
     for dstep in (0, *cfg.ttc_steps):
         ahead = (v * (dstep * DT))[:, :, None]                                          # ego projected on
         ex = xy[..., 0][:, :, None] + ce * ahead
@@ -191,8 +203,18 @@ def agent_conflict(traj: torch.Tensor, v: torch.Tensor, d: torch.Tensor, ctx: Sc
         ax = pos[..., 0, None] + vel[..., 0, None] * t
         ay = pos[..., 1, None] + vel[..., 1, None] * t
         rel = torch.stack([ax - ex, ay - ey], -1)                                      # (B, C, A, F, 2)
-        ov = _overlap(rel, ce, se, ca, sa, le, we, la, wa) & _ahead(rel, ce, se, cfg.ego_length) & moving
-        hit = hit | (ov & use[..., None]).flatten(2).any(-1)
+        ov = _overlap(rel, ce, se, ca, sa, le, we, la, wa)
+        fault = _ahead(rel, ce, se, cfg.ego_length) & moving
+        if dstep == 0:
+            # the evaluation judges a collision at its first overlap: an agent that first touches
+            # the ego from behind is not the ego's fault, and braking cannot avoid it, so it is no
+            # hard conflict at any later step or projection (J_sel's collision cost still prefers
+            # the candidates that stay ahead of it); one beside or ahead at first contact is
+            first = ov & (ov.cumsum(-1) == 1)
+            rear = ov.any(-1) & ~(first & fault).any(-1)
+            hit = hit | ((first & fault).any(-1) & use).any(-1)
+        else:
+            hit = hit | ((ov & fault).any(-1) & use & ~rear).any(-1)
     return hit
 
 
@@ -288,7 +310,8 @@ def fallback_stop(ctx: SceneContext, F: int, cfg: SafetyConfig) -> tuple[torch.T
     s_a, l_a = _project(ctx.agents_future.reshape(B, N * F, 2), path)
     s_a, l_a = s_a.view(B, N, F), l_a.view(B, N, F)
     width = ctx.agents_half[..., 1, None] + cfg.ego_width / 2 + cfg.margin_lat
-    block = ctx.agents_valid[..., None] & (l_a < width) & (s_a > 0)
+    ahead = ctx.agents_pos[..., 0] > -cfg.ego_length / 4                               # not closing from behind
+    block = (ctx.agents_valid & ahead)[..., None] & (l_a < width) & (s_a > 0)
     gap = ctx.agents_half[..., 0, None] + cfg.ego_length / 2 + STANDSTILL_GAP
     s_stop = torch.where(block, s_a - gap, torch.full_like(s_a, float("inf"))).flatten(1).amin(-1)
     s_l, l_l = _project(ctx.stop_lines, path)

@@ -115,7 +115,8 @@ def _leader_cap(batch, fut, valid, headway, future, lines, stop) -> torch.Tensor
     agents = batch["agents"]
     length = agents[:, :, -1, 6]
     v_lead = agents[:, :, -1, 4].clamp(min=0.0)                                     # along ego x
-    in_corr = (fut[..., 1].abs() < CORRIDOR) & (fut[..., 0] > 0) & valid[..., None]
+    ahead = agents[:, :, -1, 0] > 0                                                  # a leader is ahead now:
+    in_corr = (fut[..., 1].abs() < CORRIDOR) & (fut[..., 0] > 0) & (valid & ahead)[..., None]   # not one closing from behind
     gap_needed = length[..., None] / 2 + EGO_LENGTH / 2 + STANDSTILL_GAP + headway[:, None, None] * v_lead[..., None]
     cap_agents = torch.where(in_corr, fut[..., 0] - gap_needed, torch.full_like(fut[..., 0], float("inf"))).amin(1)
     if batch.get("lights") is not None and "lights_valid" in batch:

@@ -171,12 +171,18 @@ def select(traj: torch.Tensor, valid: torch.Tensor, ctx: SceneContext, K: int,
     cand, ok, conflict, d = candidate_set(traj.view(B, K, F, 3), valid.view(B, K), ctx, cfg)
     C = cand.shape[1]
     c = costs(cand, ctx, cfg, d)
-    total = torch.where(ok, c["total"], torch.full_like(c["total"], float("inf")))
+    use = ok
+    if cfg.safety.enabled and cfg.safety.variant_use != "all":
+        sampled = (torch.arange(C, device=traj.device) < K)[None]
+        own_ok = ok[:, :K]
+        blocked = own_ok.any(1, keepdim=True) if cfg.safety.variant_use == "fallback" else own_ok.repeat(1, C // K)
+        use = ok & (sampled | ~blocked)
+    total = torch.where(use, c["total"], torch.full_like(c["total"], float("inf")))
     if cfg.mode == "cost":
         choice = total.argmin(1)
     else:  # base: the first valid candidate, no cost-based choice
         idx = torch.arange(C, device=traj.device).expand(B, C)
-        choice = torch.where(ok, idx, torch.full_like(idx, C)).amin(1).clamp(max=C - 1)
+        choice = torch.where(use, idx, torch.full_like(idx, C)).amin(1).clamp(max=C - 1)
     any_valid = ok.any(1)
     chosen = cand.gather(1, choice[:, None, None, None].expand(B, 1, F, 3))[:, 0]
     stop, kind = fallback_stop(ctx, F, cfg.safety)
