@@ -950,7 +950,8 @@ def _add_validate(sub) -> None:
                                     "killed run resumes from the last checkpoint. Exit 0 all gates pass, 1 a gate failed, 2 bad "
                                     "input or usage, 3 an internal error (with the log's path).")
     pp.add_argument("--config", type=Path, default=None, help="a pipeline TOML merged over the preset (unknown keys are errors)")
-    pp.add_argument("--preset", choices=("smoke", "default", "paper"), default=None,
+    from toolchain.pipeline.config import PRESETS as PIPELINE_PRESETS
+    pp.add_argument("--preset", choices=PIPELINE_PRESETS, default=None,
                     help="the shipped preset (default: the config's `preset`, else default)")
     pp.add_argument("--profile", default=None, help="the target profile of the latency gates (default orin-agx-64gb-maxn)")
     pp.add_argument("--baseline", type=Path, default=None, help="a stored baseline report for the regression gates")

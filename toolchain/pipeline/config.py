@@ -1,6 +1,6 @@
 """The pipeline's configuration: one frozen dataclass per stage, read from TOML.
 
-A config is a shipped preset (`toolchain/pipeline/presets/{smoke,default,paper}.toml`) with an
+A config is a shipped preset (`toolchain/pipeline/presets/{smoke,default,quality,paper}.toml`) with an
 optional user file merged over it table by table (`--config FILE`); every table and key is
 checked, and an unknown one is an error naming the file. The stage configs are what the cache keys
 hash (`StageConfig.key_dict`), so changing one stage's table reruns that stage and those after it.
@@ -15,7 +15,7 @@ from pathlib import Path
 
 from toolchain.errors import InputError
 
-PRESETS = ("smoke", "default", "paper")
+PRESETS = ("smoke", "default", "quality", "paper")
 STAGES = ("data", "teacher", "distill", "quantize", "export", "viz", "bench", "validate", "gate")
 
 
