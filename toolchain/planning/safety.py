@@ -310,7 +310,7 @@ def fallback_stop(ctx: SceneContext, F: int, cfg: SafetyConfig) -> tuple[torch.T
     s_a, l_a = _project(ctx.agents_future.reshape(B, N * F, 2), path)
     s_a, l_a = s_a.view(B, N, F), l_a.view(B, N, F)
     width = ctx.agents_half[..., 1, None] + cfg.ego_width / 2 + cfg.margin_lat
-    ahead = ctx.agents_pos[..., 0] > -cfg.ego_length / 4                               # not closing from behind
+    ahead = _ahead(ctx.agents_pos, 1.0, 0.0, cfg.ego_length)                           # t0, ego frame: not closing from behind
     block = (ctx.agents_valid & ahead)[..., None] & (l_a < width) & (s_a > 0)
     gap = ctx.agents_half[..., 0, None] + cfg.ego_length / 2 + STANDSTILL_GAP
     s_stop = torch.where(block, s_a - gap, torch.full_like(s_a, float("inf"))).flatten(1).amin(-1)
