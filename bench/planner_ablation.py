@@ -1,6 +1,7 @@
 """The planner's ablations on a benchmark bank, side by side on the same scenes and noise: one
 model (the teacher by default) under several planner settings (safety-first selection on / off,
-guidance off / fixed / dynamic, cost-based vs base selection, K, DDPM-1000), the paired one-shot
+guidance off / fixed / dynamic, cost-based vs base selection, K, DDPM-1000, the encoder's kappa / gamma
+set at inference), the paired one-shot
 and closed-loop tiers of `sddt evaluate --bank` with 95 % intervals against the first variant,
 and how often each variant's valid set was empty (before and after the speed-profile variants).
 
@@ -52,6 +53,9 @@ class StatsAdapter(SDDPlannerAdapter):
 
 
 def build(model, schedule, base_cfg, spec: dict):
+    import copy
+
+    from teacher.encoder import set_attention
     from toolchain.diffusion.samplers import SamplerSpec
     from toolchain.planning.planner import Planner, PlannerConfig
     from toolchain.planning.safety import SafetyConfig
@@ -63,6 +67,10 @@ def build(model, schedule, base_cfg, spec: dict):
             sel = dataclasses.replace(sel, **{field: value})
         elif part == "safety":
             sel = dataclasses.replace(sel, safety=dataclasses.replace(sel.safety, **{field: value}))
+    attn = {k.split(".", 1)[1]: v for k, v in spec.get("set", {}).items() if k.startswith("model.")}
+    if attn:                                              # model.kappa / model.gamma: the Table III sweeps
+        model = copy.deepcopy(model)                      # at inference, on this variant's own copy
+        set_attention(model.encoder, **attn)
     if "safety" in spec:
         sel = dataclasses.replace(sel, safety=SafetyConfig(enabled=spec["safety"]))
     if "selection" in spec:
@@ -83,7 +91,7 @@ def main() -> None:
     ap.add_argument("--bank", type=Path, required=True)
     ap.add_argument("--variants", default="full,no-safety",
                     help=f"comma-separated, from {', '.join(VARIANTS)}, or settings of the default planner: "
-                         "'selection.eta_spd=2;safety.jerk=3'")
+                         "'selection.eta_spd=2;safety.jerk=3', or the encoder's kappa / gamma at inference: 'model.kappa=0.2'")
     ap.add_argument("--tier", choices=("both", "one-shot", "closed-loop"), default="both")
     ap.add_argument("--scenes", type=int, default=None, help="one-shot: the bank's first N scenes (default all)")
     ap.add_argument("--scenarios", type=int, default=64, help="closed loop: the first N windows (each log's first first)")

@@ -227,3 +227,19 @@ class StyleAwareEncoder(nn.Module):
         if route is not None:
             out["route_emb"] = route
         return out
+
+
+def set_attention(encoder: StyleAwareEncoder, kappa: float | None = None, gamma: float | None = None) -> None:
+    """Inference-time kappa / gamma for the Table III sweeps on a trained encoder (nothing is
+    retrained): every distance-aware layer's kappa, every fusion block's gamma. ValueError for a
+    kappa outside (KAPPA_MIN, 1] or a negative gamma."""
+    if gamma is not None and not gamma >= 0:
+        raise ValueError(f"gamma must be >= 0, got {gamma!r}")
+    rho = None if kappa is None else rho_for_kappa(kappa)
+    with torch.no_grad():
+        for layer in encoder.agent_attn:
+            if rho is not None:
+                layer.rho.fill_(rho)
+    for blk in encoder.st:
+        if gamma is not None:
+            blk.gamma = gamma

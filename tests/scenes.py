@@ -19,6 +19,6 @@ def safety_fields(B: int, N: int, dtype=torch.float32, half_width: float = 50.0,
            "lane_left": torch.full((B, P), half_width, dtype=dtype), "lane_right": torch.full((B, P), half_width, dtype=dtype),
            "lane_half": torch.full((B, P), 0.6 * 270.0 / (P - 1), dtype=dtype), "lane_ok": torch.ones(B, P, dtype=torch.bool),
            "stop_lines": torch.zeros(B, 1, 2, dtype=dtype), "stop_ok": torch.zeros(B, 1, dtype=torch.bool),
-           "route_ok": torch.ones(B, dtype=torch.bool)}
+           "route_ok": torch.ones(B, dtype=torch.bool), "agents_decel": torch.zeros(B, N, dtype=dtype)}
     out.update(lights or {})
     return out

@@ -347,3 +347,72 @@ def test_variant_use_keeps_the_sampled_profile_while_it_is_valid(use):
     assert int(sel["choice"][0]) > 0 and not bool(sel["fallback"][0])
     with pytest.raises(ValueError):
         SafetyConfig(variant_use="sometimes")
+
+
+def test_predict_is_constant_deceleration_to_a_stop():
+    """Oracle: 10 m/s braking at 2.5 m/s^2 stops after 4 s and 20 m (15 m at 2 s), then stays;
+    decel 0 is constant velocity; the direction is the velocity's."""
+    from toolchain.planning.scene import predict
+
+    t = torch.tensor([1.0, 2.0, 4.0, 5.0])
+    p = predict(torch.zeros(1, 2), torch.tensor([[10.0, 0.0]]), torch.tensor([2.5]), t)
+    assert torch.allclose(p[0, :, 0], torch.tensor([8.75, 15.0, 20.0, 20.0])) and (p[0, :, 1] == 0).all()
+    p = predict(torch.tensor([[1.0, 2.0]]), torch.tensor([[3.0, 4.0]]), torch.tensor([1.0]), torch.tensor([2.0]))
+    assert torch.allclose(p[0, 0], torch.tensor([1.0, 2.0]) + 8.0 * torch.tensor([0.6, 0.8]))
+    g = torch.Generator().manual_seed(0)
+    pos, vel = torch.randn(64, 2, generator=g) * 20, torch.randn(64, 2, generator=g) * 8
+    decel = torch.rand(64, generator=g) * 8 * (torch.rand(64, generator=g) < 0.7)
+    t = torch.arange(1, 51) * 0.1
+    p = predict(pos, vel, decel, t)
+    s = (p - pos[:, None]).norm(dim=-1)
+    speed = vel.norm(dim=-1)
+    assert (torch.diff(s, dim=1) >= -1e-4).all()                                     # never moves back
+    stop = torch.where(decel > 0, speed**2 / (2 * decel.clamp(min=1e-6)), torch.full_like(speed, float("inf")))
+    assert (s <= stop[:, None] + 1e-3).all()                                         # never past its stop
+    cv = decel == 0
+    assert torch.allclose(p[cv], (pos[:, None] + vel[:, None] * t[None, :, None])[cv], atol=1e-4)
+
+
+def _braking_batch(v0=8.0, decel=4.0, x0=25.0):
+    """_batch with agent 0 ahead at x0, v0 m/s at t0, braking at `decel` over its 2 s history."""
+    b = _batch(agent_x=x0, agent_v=v0)
+    tk = (torch.arange(21) - 20) * 0.1                                               # history times, t0 last
+    b["agents"][:, 0, :, 4] = v0 - decel * tk
+    b["agents"][:, 0, :, 0] = x0 + v0 * tk - 0.5 * decel * tk**2
+    b["agents_mask"] = torch.ones(1, 2, 21, dtype=torch.bool)
+    return b
+
+
+def test_agent_decel_reads_braking_from_the_history():
+    from toolchain.planning.scene import agent_decel
+
+    assert agent_decel(_braking_batch(decel=3.0))[0, 0] == pytest.approx(3.0, abs=1e-4)
+    assert agent_decel(_braking_batch(decel=20.0, v0=30.0))[0, 0] == pytest.approx(8.0)      # capped at hard braking
+    for gentle in (0.0, 0.8, -2.0):                    # steady, below the 1 m/s^2 threshold, speeding up
+        assert agent_decel(_braking_batch(decel=gentle))[0, 0] == 0.0, gentle
+    b = _braking_batch(decel=3.0)
+    b["agents_mask"][:, 0, -6] = False                 # the frame 0.5 s ago was not observed: nothing read
+    assert agent_decel(b)[0, 0] == 0.0
+    b = _braking_batch(decel=3.0)
+    b["agents"] = b["agents"][:, :, -1:]                # a one-frame history: constant velocity, no error
+    b["agents_mask"] = b["agents_mask"][:, :, -1:]
+    assert agent_decel(b)[0, 0] == 0.0
+
+
+def test_a_leader_braking_to_a_stop_is_predicted_to_stop():
+    """A leader 25 m ahead at 8 m/s braking at 4 m/s^2 stops 8 m on (at 33 m): the braking
+    prediction holds it there, so a constant 10 m/s plan conflicts (the fallback stops behind it);
+    under constant velocity it drives on to 65 m and the same plan looks safe."""
+    from toolchain.planning.scene import scene_context
+
+    b = _braking_batch()
+    traj, valid, _ = make_feasible(straight(1, 10.0), torch.tensor([10.0]), FeasibilityLimits())
+    for prediction, end in (("braking", 33.0), ("constant-velocity", 65.0)):
+        cfg = SelectionConfig(safety=SafetyConfig(prediction=prediction))
+        ctx = scene_context(b, torch.tensor([1]), F, prediction=prediction)
+        assert ctx.agents_future[0, 0, -1, 0] == pytest.approx(end, abs=1e-3)
+        assert bool(select(traj, valid, ctx, 1, cfg)["conflict"][0, 0]) == (prediction == "braking")
+        stop, _ = fallback_stop(ctx, F, cfg.safety)
+        assert stop[0, -1, 0] <= 33.0 - 2.4 - 2.4 - 2.0 + 1e-3
+    with pytest.raises(ValueError, match="prediction"):
+        SafetyConfig(prediction="psychic")

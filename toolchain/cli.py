@@ -679,21 +679,12 @@ def _json_default(o):
 
 def _override_attention(model, kappa, gamma) -> None:
     """Inference-time overrides for the kappa / gamma sweeps (a trained model is not retrained)."""
-    import torch
+    from teacher.encoder import set_attention
 
-    from teacher.encoder import rho_for_kappa
-
-    for layer in model.encoder.agent_attn:
-        if kappa is not None:
-            try:
-                rho = rho_for_kappa(kappa)
-            except ValueError as e:
-                raise InputError(None, f"--{e}") from None
-            with torch.no_grad():
-                layer.rho.fill_(rho)
-    for blk in model.encoder.st:
-        if gamma is not None:
-            blk.gamma = gamma
+    try:
+        set_attention(model.encoder, kappa, gamma)
+    except ValueError as e:
+        raise InputError(None, f"--{e}") from None
 
 
 # ---- parser -----------------------------------------------------------------------------------------

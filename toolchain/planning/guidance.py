@@ -2,8 +2,9 @@
 
 Energies on a trajectory X (metres, ego frame, F waypoints at 10 Hz):
     E_collision = sum_k sum_i exp(-d_i(k)^2 / sigma_d^2),   sigma_d = 2.5 m            (IV-C4)
-      d_i(k): distance from waypoint k to agent i's *predicted* position at k (constant-velocity
-      extrapolation of its t0 state; logged futures are not available at inference)
+      d_i(k): distance from waypoint k to agent i's *predicted* position at k (scene.predict: its
+      t0 velocity, or its braking read from history held to a stop; logged futures are not
+      available at inference)
     E_speed = sum_k ((v_k - v_desired(t, k)) / v_limit)^2                                 (IV-C5)
       v_desired(t, k): the style's benchmark factor(style) v_limit (1.1 / 1.0 / 0.85), lowered where
       waypoint k would close in on the predicted leader or a red stop line nearer than the style's

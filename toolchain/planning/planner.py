@@ -115,7 +115,7 @@ class Planner:
 
     # ---- the four stages: pure tensor functions --------------------------------------------------
     def input_stage(self, batch: dict[str, torch.Tensor], style: torch.Tensor):
-        ctx = scene_context(batch, style, self.future)
+        ctx = scene_context(batch, style, self.future, prediction=self.cfg.selection.safety.prediction)
         split = hasattr(self.model, "encoder") and hasattr(self.model.normalizer, "inputs")
         inp = self.model.normalizer.inputs(batch) if split else batch
         return ctx, ctx.repeat(self.cfg.num_candidates), inp

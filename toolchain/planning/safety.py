@@ -7,7 +7,9 @@ Every function is plain tensor algebra with no Python branch on a tensor value (
 is one captured graph: torch.compile, torch.export, the deployable's AOTInductor package).
 
 Conflicts, in the evaluation's own terms (toolchain/evaluation/metrics.py), against the agents'
-constant-velocity predictions (the planner never sees logged futures):
+predictions (scene.predict: constant velocity, or, by default, an agent braking now keeps braking
+at the rate read from its last 0.5 s of history until it stops; the planner never sees logged
+futures):
     collision   the ego's oriented box (grown by a margin) overlaps an agent's predicted box while
                 the ego moves and the agent is not behind its rear quarter (at fault)
     ttc         the same, with the ego projected on at its speed and heading for 0.3, 0.6 and 0.9 s
@@ -40,7 +42,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from toolchain.planning.scene import DT, STANDSTILL_GAP, SceneContext
+from toolchain.planning.scene import DT, PREDICTIONS, STANDSTILL_GAP, SceneContext, predict
 
 FALLBACK_KINDS = ("none", "route", "straight")   # PlanOutput.fallback_kind indexes this
 VARIANT_USES = ("all", "correct", "fallback")
@@ -67,10 +69,15 @@ class SafetyConfig:
     variant_use: str = "all"      # which speed-profile variants J_sel may choose: all | correct (a path's
                                   # variants only when its own profile conflicts) | fallback (only when no
                                   # sampled profile is valid)
+    prediction: str = "braking"   # how agents move on, for the checks, the fallback, the leader cap and
+                                  # guidance alike (scene.PREDICTIONS): braking (an agent braking now keeps
+                                  # braking to a stop) | constant-velocity
 
     def __post_init__(self):
         if self.variant_use not in VARIANT_USES:
             raise ValueError(f"variant_use must be one of {VARIANT_USES}, got {self.variant_use!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if any(not (-10.0 <= a <= 4.0) for a in self.profiles):
             raise ValueError("speed-profile accelerations must lie in [-10, 4] m/s^2")
         if self.jerk <= 0 or self.agents_checked < 1 or self.dac_stride < 1:
@@ -184,6 +191,7 @@ def agent_conflict(traj: torch.Tensor, v: torch.Tensor, d: torch.Tensor, ctx: Sc
     use = torch.isfinite(near)
     pos = ctx.agents_pos[:, None].expand(B, C, N, 2).gather(2, idx[..., None].expand(B, C, A, 2))
     vel = ctx.agents_vel[:, None].expand(B, C, N, 2).gather(2, idx[..., None].expand(B, C, A, 2))
+    dec = ctx.agents_decel[:, None].expand(B, C, N).gather(2, idx)
     dirs = ctx.agents_dir[:, None].expand(B, C, N, 2).gather(2, idx[..., None].expand(B, C, A, 2))
     half = ctx.agents_half[:, None].expand(B, C, N, 2).gather(2, idx[..., None].expand(B, C, A, 2))
     ca, sa = dirs[..., 0, None], dirs[..., 1, None]                                     # (B, C, A, 1)
@@ -199,10 +207,8 @@ def agent_conflict(traj: torch.Tensor, v: torch.Tensor, d: torch.Tensor, ctx: Sc
         ahead = (v * (dstep * DT))[:, :, None]                                          # ego projected on
         ex = xy[..., 0][:, :, None] + ce * ahead
         ey = xy[..., 1][:, :, None] + se * ahead
-        t = (k + dstep) * DT                                                           # the agent at that later time
-        ax = pos[..., 0, None] + vel[..., 0, None] * t
-        ay = pos[..., 1, None] + vel[..., 1, None] * t
-        rel = torch.stack([ax - ex, ay - ey], -1)                                      # (B, C, A, F, 2)
+        a_xy = predict(pos, vel, dec, (k + dstep) * DT)                                # the agent at that later time
+        rel = torch.stack([a_xy[..., 0] - ex, a_xy[..., 1] - ey], -1)                  # (B, C, A, F, 2)
         ov = _overlap(rel, ce, se, ca, sa, le, we, la, wa)
         fault = _ahead(rel, ce, se, cfg.ego_length) & moving
         if dstep == 0:

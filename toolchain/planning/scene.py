@@ -13,11 +13,15 @@ STYLE_HEADWAY = (1.0, 1.5, 2.0)        # s: time gap each style keeps to a leade
 STANDSTILL_GAP = 2.0                   # m
 CORRIDOR = 2.0                         # m: lateral half-width of the ego's path for leader detection
 EGO_LENGTH = 4.8                       # m, used for leader gaps (the log's vehicle size where known)
+PREDICTIONS = ("braking", "constant-velocity")
+BRAKE_WINDOW = 0.5                     # s of history an agent's deceleration is read over
+BRAKE_MIN = 1.0                        # m/s^2: gentler speed changes (or noise) keep constant velocity
+BRAKE_MAX = 8.0                        # m/s^2: a read deceleration is capped at hard braking
 
 
 @dataclass
 class SceneContext:
-    agents_future: torch.Tensor   # (B, N, F, 2) constant-velocity extrapolation of the agents' t0 states
+    agents_future: torch.Tensor   # (B, N, F, 2) predicted positions (predict: constant velocity, or braking to a stop)
     agents_valid: torch.Tensor    # (B, N)
     agents_pos: torch.Tensor      # (B, N, 2) at t0
     agents_vel: torch.Tensor      # (B, N, 2) at t0
@@ -41,6 +45,7 @@ class SceneContext:
     stop_lines: torch.Tensor      # (B, G, 2) traffic-light stop lines
     stop_ok: torch.Tensor         # (B, G) the light says stop: red, or yellow with 3 m/s^2 enough
     route_ok: torch.Tensor        # (B,) route_path follows an on-route lane (else a straight line ahead)
+    agents_decel: torch.Tensor    # (B, N) the prediction's constant deceleration (0: constant velocity), m/s^2
 
     def repeat(self, k: int) -> "SceneContext":
         return SceneContext(**{f: getattr(self, f).repeat_interleave(k, dim=0) for f in self.__dataclass_fields__})
@@ -50,13 +55,47 @@ class SceneContext:
 pytree.register_dataclass(SceneContext, serialized_type_name="sddt.SceneContext")
 
 
-def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: int, speed_factor=STYLE_SPEED_FACTOR) -> SceneContext:
+def agent_decel(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, N) >= 0: each agent's braking read from its history, the drop of its speed along its
+    heading over the last BRAKE_WINDOW s (both frames observed), when it exceeds BRAKE_MIN m/s^2
+    (capped at BRAKE_MAX); 0 for an agent holding or gaining speed, or with too short a history."""
+    agents = batch["agents"]                     # (B, N, T, 8)
+    T = agents.shape[2]
+    w = min(max(int(round(BRAKE_WINDOW / DT)), 1), T - 1)
+    if w < 1:
+        return agents.new_zeros(agents.shape[:2])
+    u = (agents[..., 4:6] * agents[..., 2:4]).sum(-1)                               # speed along heading (B, N, T)
+    seen = torch.ones_like(u[..., -1], dtype=torch.bool)
+    if "agents_mask" in batch:
+        mask = batch["agents_mask"].bool()
+        seen = mask[:, :, -1] & mask[:, :, -1 - w]
+    a = (u[..., -1] - u[..., -1 - w]) / (w * DT)
+    brake = seen & (a < -BRAKE_MIN) & (u[..., -1] > 0)
+    return torch.where(brake, (-a).clamp(max=BRAKE_MAX), torch.zeros_like(a))
+
+
+def predict(pos: torch.Tensor, vel: torch.Tensor, decel: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Agents' positions at times t (..., F) [s] from their t0 position and velocity (..., 2) and a
+    constant deceleration decel (...) along the velocity, held at rest once stopped: (..., F, 2).
+    decel = 0 is the constant-velocity prediction."""
+    speed = vel.norm(dim=-1)
+    t_stop = speed / decel.clamp(min=1e-6)
+    tt = torch.minimum(t, t_stop[..., None])
+    frac = 1 - 0.5 * decel[..., None] * tt / speed[..., None].clamp(min=1e-6)     # in [0.5, 1] for tt <= t_stop
+    return pos[..., None, :] + vel[..., None, :] * (tt * frac)[..., None]
+
+
+def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: int, speed_factor=STYLE_SPEED_FACTOR,
+                  prediction: str = "braking") -> SceneContext:
+    """prediction: how the agents move on (PREDICTIONS): `braking` keeps an agent's braking read
+    from its history (agent_decel) until it stops, `constant-velocity` its t0 velocity."""
     agents = batch["agents"]                     # (B, N, T, 8): x, y, cos, sin, vx, vy, l, w
     pos = agents[:, :, -1, :2]
     vel = agents[:, :, -1, 4:6]
     valid = batch["agents_valid"]
     steps = torch.arange(1, future + 1, dtype=pos.dtype, device=pos.device) * DT
-    fut = pos[:, :, None, :] + vel[:, :, None, :] * steps[None, None, :, None]      # predicted, not logged
+    decel = agent_decel(batch).to(pos.dtype) if prediction == "braking" else pos.new_zeros(pos.shape[:2])
+    fut = predict(pos, vel, decel, steps)                                            # predicted, not logged
     limit = batch["speed_limit"].to(pos.dtype).clamp(min=1.0)
     factor = torch.tensor(speed_factor, dtype=pos.dtype, device=pos.device)[style.long()]
     dist = pos.norm(dim=-1)
@@ -74,7 +113,7 @@ def scene_context(batch: dict[str, torch.Tensor], style: torch.Tensor, future: i
         path = batch["route_path"].to(pos.dtype)
     route_ok = ((batch["lanes_attr"][..., 1] > 0.5) & batch["lanes_valid"]).any(-1)
     return SceneContext(fut, valid, pos, vel, ego_speed, limit, factor * limit, curv, density, path, cap,
-                        batch["ego_hist"][:, -1, 5].to(pos.dtype), dirs, half, *lane, stop_lines, stop_ok, route_ok)
+                        batch["ego_hist"][:, -1, 5].to(pos.dtype), dirs, half, *lane, stop_lines, stop_ok, route_ok, decel)
 
 
 def _lane_cells(batch) -> tuple[torch.Tensor, ...]:
