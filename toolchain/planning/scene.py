@@ -79,7 +79,7 @@ def predict(pos: torch.Tensor, vel: torch.Tensor, decel: torch.Tensor, t: torch.
     constant deceleration decel (...) along the velocity, held at rest once stopped: (..., F, 2).
     decel = 0 is the constant-velocity prediction."""
     speed = vel.norm(dim=-1)
-    t_stop = speed / decel.clamp(min=1e-6)
+    t_stop = torch.where(decel > 0, speed / decel.clamp(min=1e-6), torch.full_like(speed, float("inf")))   # decel 0: never
     tt = torch.minimum(t, t_stop[..., None])
     frac = 1 - 0.5 * decel[..., None] * tt / speed[..., None].clamp(min=1e-6)     # in [0.5, 1] for tt <= t_stop
     return pos[..., None, :] + vel[..., None, :] * (tt * frac)[..., None]
