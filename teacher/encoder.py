@@ -235,11 +235,11 @@ def set_attention(encoder: StyleAwareEncoder, kappa: float | None = None, gamma:
     kappa outside (KAPPA_MIN, 1] or a negative gamma."""
     if gamma is not None and not gamma >= 0:
         raise ValueError(f"gamma must be >= 0, got {gamma!r}")
-    rho = None if kappa is None else rho_for_kappa(kappa)
-    with torch.no_grad():
-        for layer in encoder.agent_attn:
-            if rho is not None:
+    if kappa is not None:
+        rho = rho_for_kappa(kappa)
+        with torch.no_grad():
+            for layer in encoder.agent_attn:
                 layer.rho.fill_(rho)
-    for blk in encoder.st:
-        if gamma is not None:
+    if gamma is not None:
+        for blk in encoder.st:
             blk.gamma = gamma
