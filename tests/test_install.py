@@ -43,9 +43,11 @@ def installed(tmp_path_factory):
     site = _site_packages(venv)
     deps = sorted({sysconfig.get_path("purelib"), sysconfig.get_path("platlib")})
     (site / "_dev_venv_dependencies.pth").write_text("".join(d + "\n" for d in deps))
-    # a new user's environment: no SDDT_ENGINE (the suite's eager default), so the smoke pipeline below
-    # compiles the deployable's CPU runtime at export and validates through it
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME", "SDDT_ENGINE")}
+    # a new user's environment, but with the suite's SDDT_ENGINE=eager: compiling the deployable's CPU
+    # runtime at export is tests/test_compiled.py's (here it cost 95 of the pipeline's 132 s); what is
+    # particular to an installed copy, keying that runtime from the installed sources, is checked below
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
+    env["SDDT_ENGINE"] = "eager"
     env.update(XDG_CACHE_HOME=str(root / "cache"), HOME=str(root / "home"), PYTHONDONTWRITEBYTECODE="1")
     py = venv / "bin" / "python"
     r = subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index", "--ignore-installed",
@@ -79,6 +81,11 @@ def test_installed_copy_finds_its_shipped_profiles(installed):
     rows = json.loads(r.stdout)["profiles"]
     assert {"orin-nx-16gb", "orin-agx-64gb-maxn", "orin-nano-8gb"} <= {p["name"] for p in rows} and len(rows) == 7
     assert all(Path(p["path"]).is_relative_to(site / "toolchain" / "profiles") for p in rows)
+    # the compiled runtime's cache key is computed from the installed copy's sources, the checkout's bytes
+    from toolchain.compile_cache import code_digest
+    r = subprocess.run([str(venv / "bin" / "python"), "-c", "from toolchain.compile_cache import code_digest; print(code_digest())"],
+                       capture_output=True, text=True, env=env, cwd=work)
+    assert r.returncode == 0 and r.stdout.strip() == code_digest(), r.stderr
     r = _sddt(installed, "profile", "show", "orin-nx-16gb")
     assert r.returncode == 0 and "Orin NX" in r.stdout, r.stderr
     r = _sddt(installed, "profile", "show", "host")                # not calibrated: one line naming the user's cache
