@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from quant.calibrate import calibrate, fidelity, sensitivity
+from quant.calibrate import basis_precision, calibrate, fidelity, sensitivity, weight_only
 from quant.config import QuantConfig
 from quant.deploy import DeployModel, pack
 from quant.modules import Int8Linear
@@ -124,7 +124,7 @@ def _load_packed(path: Path, expected_sha: str) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}
 
 
-def _precision_table(policy: PrecisionPolicy, calib: dict, sens: dict | None) -> list[dict]:
+def _precision_table(policy: PrecisionPolicy, calib: dict, sens: dict | None, wonly: dict | None = None) -> list[dict]:
     rows = []
     for n in policy.names(kind="linear") + policy.names(kind="matmul") + policy.names(kind="params"):
         row = {"name": n, "kind": policy.kinds[n], "precision": policy[n]}
@@ -135,6 +135,8 @@ def _precision_table(policy: PrecisionPolicy, calib: dict, sens: dict | None) ->
             row["sensitivity_median_ade"] = sens["per_layer"][n]["median_ade"]
             row["sensitivity_mean_ade"] = sens["per_layer"][n]["mean_ade"]
             row["fp16_fallback"] = n in sens["fp16_fallback"]
+        if wonly and n in wonly.get("per_layer", {}):
+            row["weight_only_median_ade"] = wonly["per_layer"][n]["median_ade"]
         rows.append(row)
     return rows
 
@@ -166,21 +168,24 @@ def quantize(student_path: str | Path, data_dir: str | Path | None, out_dir: str
     timesteps, cfg = deploy_timesteps(smeta, schedule.T, cfg, student_path / "checkpoint.json")
     policy = default_policy(student)
     qparams, calib = calibrate(student, norm, policy, schedule, train, cfg, timesteps, quiet)
-    sens = None
+    basis, basis_m = basis_precision(student, train, cfg)
+    sens = wonly = None
     if cfg.sensitivity:
         policy, sens = sensitivity(student, norm, policy, qparams, schedule, train, cfg, timesteps, quiet)
+        if cfg.weight_only:
+            policy, wonly = weight_only(student, norm, policy, qparams, schedule, train, cfg, timesteps, basis, quiet)
     qparams = {n: q for n, q in qparams.items() if policy[n] == "int8"}
-    packed = pack(student, policy, qparams)
+    packed = pack(student, policy, qparams, basis)
     deploy = DeployModel.from_packed(student.cfg, norm, packed, policy, timesteps)
     fid = fidelity(student, deploy, schedule, val, cfg, cfg.report_scenes, quiet)
     fp32_bytes = int(sum(p.numel() * 4 for p in student.state_dict().values() if p.is_floating_point()))
-    counts = {p: len(policy.names(p, "linear")) for p in ("int8", "fp16", "fp32")}
+    counts = {p: len(policy.names(p, "linear")) for p in ("int8", "int8w", "fp16", "fp32")}
     report = {
         "kind": "sdd-quantize-report", "student": str(student_path), "timesteps": timesteps,
-        "precision_counts": counts, "layers": _precision_table(policy, calib, sens), "calibration": calib,
-        "sensitivity": sens, "fidelity": fid,
+        "precision_counts": counts, "layers": _precision_table(policy, calib, sens, wonly), "calibration": calib,
+        "sensitivity": sens, "weight_only": wonly, "fidelity": fid,
         "size": {"fp32_student_bytes": fp32_bytes, "packed_bytes": _weights_bytes(packed),
-                 "ratio": round(fp32_bytes / _weights_bytes(packed), 2)},
+                 "ratio": round(fp32_bytes / _weights_bytes(packed), 2), "basis": basis_m},
         "execution": execution_note(), "config": cfg.to_dict(), "wall_s": None,
     }
     sources = {"student": _checkpoint_hashes(student_path, smeta), "dataset": {"content_sha256": dataset_digest(data_dir)}}
@@ -204,6 +209,17 @@ def quantize(student_path: str | Path, data_dir: str | Path | None, out_dir: str
     return {"out": str(out_dir), "report": str(out_dir / "report.json"), "precision_counts": counts,
             "fidelity": fid, "size": report["size"], "sensitivity_fp16_fallback": (sens or {}).get("fp16_fallback", []),
             "wall_s": report["wall_s"]}
+
+
+def _size_record(qreport: dict, weights_bytes: int) -> dict:
+    """The deployable's size against its FP32 student (the manifest's `size`, the size gate's metric)."""
+    size = qreport.get("size") if isinstance(qreport.get("size"), dict) else {}
+    fp32 = size.get("fp32_student_bytes")
+    if not isinstance(fp32, int) or fp32 <= 0:
+        raise InputError("quantize report", "has no FP32 student size (size.fp32_student_bytes); rerun `sddt quantize`")
+    return {"weights_bytes": weights_bytes, "fp32_student_bytes": fp32, "ratio": round(fp32 / weights_bytes, 3),
+            "basis": (size.get("basis") or {}).get("precision", "fp32"),
+            "precision_counts": qreport.get("precision_counts")}
 
 
 def _calib_summary(calib: dict) -> dict:
@@ -232,6 +248,18 @@ def report_markdown(r: dict) -> str:
              f"integer kernels median ADE {k['ade']['median']} m; integer vs emulated largest waypoint difference "
              f"{f['int8_kernels_vs_emulated_max_waypoint_m']['max']} m.", "",
              f"Weights {r['size']['packed_bytes']} B vs FP32 student {r['size']['fp32_student_bytes']} B ({r['size']['ratio']}x smaller).", ""]
+    w = r.get("weight_only")
+    if w and not w.get("skipped"):
+        lines += [f"Weight-only INT8: {len(w['int8w'])} of {w['candidates']} FP16 linear layers stored as int8 weights "
+                  f"(per-channel scales, FP16 compute), {len(w['kept_fp16'])} kept FP16 for the budget; median ADE "
+                  f"{w['search'][-1]['median_ade']} m on {w['scenes']} train scenes (budget {w['budget_median_ade']}).", ""]
+    elif w:
+        lines += [f"Weight-only INT8: skipped ({w['skipped']}).", ""]
+    b = r["size"].get("basis")
+    if b:
+        lines += [f"Trajectory basis stored {b['precision']} ({b['bytes']} B): FP16 rounding moves the train "
+                  f"trajectories {b['fp16_mean_ade_m']} m on average (max waypoint {b['fp16_max_waypoint_m']} m; "
+                  f"tolerance {b['tolerance_mean_ade_m']} m).", ""]
     s = r.get("sensitivity")
     if s:
         lines += [f"Sensitivity ({s['scenes']} scenes; budget median ADE {s['budget_median_ade']} m, met: {s['met']}): "
@@ -410,6 +438,7 @@ def _export(quantized: str | Path, out_dir: str | Path, quiet: bool = False) -> 
                                   "shapes": f"static: one scene, K = {K} candidates"}},
             "execution": execution_note(),
             "weights_bytes": _weights_bytes(packed),
+            "size": _size_record(qreport, _weights_bytes(packed)),
         }
         body = canonical(manifest)
         manifest["manifest_sha256"] = hashlib.sha256(body.encode()).hexdigest()

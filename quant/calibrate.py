@@ -9,6 +9,9 @@ calibrate: the model with its INT8 layers still in FP32 (the FP16 parts already 
 sensitivity: each INT8-eligible layer alone in INT8 (everything else FP32), the selected plans'
     ADE against the FP32 student under the same noise; then, from the full policy, the most
     sensitive layers move to FP16 one at a time until the median ADE meets the budget.
+weight_only: the FP16 linear layers stored as weight-only INT8 (`int8w`), all of them on top of
+    the INT8 policy; when that misses the budget, each alone (everything else FP32) ranks them and
+    the most sensitive move back to FP16 one at a time until the median ADE meets it again.
 """
 
 from __future__ import annotations
@@ -111,8 +114,33 @@ def _idx_hash(idx: np.ndarray) -> str:
     return hashlib.sha256(np.asarray(idx, dtype=np.int64).tobytes()).hexdigest()[:16]
 
 
-def build(student, norm, policy, qparams, timesteps, int8_kernel="emulate", fp16="emulate") -> DeployModel:
-    return DeployModel.from_packed(student.cfg, norm, pack(student, policy, qparams), policy, timesteps, int8_kernel, fp16)
+def build(student, norm, policy, qparams, timesteps, int8_kernel="emulate", fp16="emulate", basis="fp32") -> DeployModel:
+    return DeployModel.from_packed(student.cfg, norm, pack(student, policy, qparams, basis), policy, timesteps, int8_kernel, fp16)
+
+
+BASIS_SHARE = 0.1   # of the ADE budget the trajectory basis's storage rounding may take
+
+
+@torch.no_grad()
+def basis_precision(student, ds, cfg: QuantConfig) -> tuple[str, dict]:
+    """The storage precision of the trajectory basis: FP16 when rounding it to FP16 moves the
+    train split's expert trajectories (through the normaliser's inverse map, FP32 arithmetic) by
+    at most BASIS_SHARE of the ADE budget on average, else FP32. -> (precision, the measurement)."""
+    norm = student.normalizer
+    idx = np.arange(len(ds))
+    xy = torch.cat([ds.gather(idx[i:i + 1024])["ego_future"][..., :2].float() for i in range(0, len(idx), 1024)])
+    z = norm.traj_to_model(xy)
+    ref = norm.traj_from_model(z)
+    basis = norm.traj_basis
+    flat = z.reshape(*z.shape[:-2], -1) * norm.traj_std
+    out = (flat @ basis.to(torch.float16).float().T + norm.traj_mean).reshape(ref.shape)
+    err = (out - ref).norm(dim=-1)                                       # (S, F) metres
+    ade = err.mean(-1)
+    tol = BASIS_SHARE * cfg.budget_ade
+    prec = "fp16" if float(ade.mean()) <= tol else "fp32"
+    return prec, {"precision": prec, "trajectories": int(len(idx)), "split": "train", "tolerance_mean_ade_m": tol,
+                  "fp16_mean_ade_m": round(float(ade.mean()), 6), "fp16_max_waypoint_m": round(float(err.max()), 6),
+                  "bytes": int(basis.numel() * (2 if prec == "fp16" else 4))}
 
 
 @torch.no_grad()
@@ -156,6 +184,52 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
                 "ranking": order, "fp16_only": {"median_ade": round(fp16_only[0], 5), "mean_ade": round(fp16_only[1], 5)},
                 "search": search, "fp16_fallback": moved}
     return cur, analysis
+
+
+@torch.no_grad()
+def weight_only(student, norm: dict, policy: PrecisionPolicy, qparams: dict, schedule: NoiseSchedule, ds, cfg: QuantConfig,
+                timesteps: list[int], basis: str = "fp32", quiet: bool = False) -> tuple[PrecisionPolicy, dict]:
+    """-> (the policy with the FP16 linear layers that tolerate it in int8w, the analysis)."""
+    idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
+    pcfg = planner_config(cfg, timesteps)
+    cand = policy.names("fp16", "linear")
+    fp32 = default_policy(student, all_fp32=True)
+    prog = Progress(len(idx) * 3, "weight-only INT8", unit="plans", quiet=quiet)
+    ref = plan_scenes(student, schedule, pcfg, ds, idx, cfg.calib_batch, cfg.seed + 10_000, prog)
+
+    def median_ade(pol, b=basis):
+        plans = plan_scenes(build(student, norm, pol, qparams, timesteps, basis=b), schedule, pcfg, ds, idx,
+                            cfg.calib_batch, cfg.seed + 10_000, prog)
+        ade, _ = ade_fde(plans, ref)
+        return round(float(np.median(ade)), 5), round(float(np.mean(ade)), 5)
+
+    start = median_ade(policy)
+    analysis = {"scenes": int(len(idx)), "split": "train", "budget_median_ade": cfg.budget_ade, "candidates": len(cand),
+                "start": {"median_ade": start[0], "mean_ade": start[1]}}
+    if start[0] > cfg.budget_ade or not cand:
+        prog.close()
+        return policy, {**analysis, "skipped": "the INT8 policy alone misses the budget" if cand else "no FP16 linear layers",
+                        "int8w": [], "met": start[0] <= cfg.budget_ade}
+    cur = policy.with_precision(cand, "int8w")
+    med, mean = median_ade(cur)
+    search = [{"fp16": [], "median_ade": med, "mean_ade": mean}]
+    back, per_layer, order = [], {}, []
+    if med > cfg.budget_ade:          # only then is the per-layer ranking needed (one pass per layer)
+        for n in cand:
+            lm, lmean = median_ade(fp32.with_precision(n, "int8w"), "fp32")
+            per_layer[n] = {"median_ade": lm, "mean_ade": lmean}
+        order = sorted(cand, key=lambda n: (-per_layer[n]["median_ade"], -per_layer[n]["mean_ade"], n))
+        prog.total = prog.n + len(idx) * len(order)
+    for n in order:
+        if med <= cfg.budget_ade:
+            break
+        back.append(n)
+        cur = cur.with_precision(n, "fp16")
+        med, mean = median_ade(cur)
+        search.append({"fp16": list(back), "median_ade": med, "mean_ade": mean})
+    prog.close()
+    return cur, {**analysis, "per_layer": per_layer, "ranking": order, "search": search, "kept_fp16": back,
+                 "int8w": cur.names("int8w"), "met": med <= cfg.budget_ade}
 
 
 @torch.no_grad()

@@ -31,6 +31,7 @@ class QuantConfig:
     samples_per_step: int = 32768    # |x| values an observer keeps per step (deterministic subsample)
     sensitivity: bool = True         # one-layer-at-a-time sensitivity analysis and the FP16 fallback
     sensitivity_scenes: int = 32     # calibration scenes the sensitivity analysis plans
+    weight_only: bool = True         # FP16 linear layers that keep the budget stored weight-only INT8 (needs sensitivity)
     budget_ade: float = 0.05         # m: median ADE of the selected plan vs the FP32 student it must meet
     report_scenes: int = 64          # val scenes of the final fidelity report
 

@@ -5,7 +5,8 @@
     Planner(model, schedule, cfg).plan(batch)          # encode once, DDIM over model.timesteps
 
 Packed tensor names: an INT8 linear `L` has `L.weight_int8` (int8, N x K), `L.weight_scale` (N),
-`L.input_scale` (1, or one per DDIM step) and `L.bias` (fp32); an FP16 or FP32 linear has
+`L.input_scale` (1, or one per DDIM step) and `L.bias` (fp32); a weight-only INT8 linear (`int8w`)
+`L.weight_int8`, `L.weight_scale` (N, its weights' absolute maximum / 127) and `L.bias` (fp16); an FP16 or FP32 linear has
 `L.weight` and `L.bias` in that dtype; every other parameter or buffer keeps its state-dict name, in
 FP16 or FP32 as the policy's `params.*` entries say (the normaliser's statistics and kappa: FP32).
 
@@ -19,7 +20,7 @@ import torch
 from torch import nn
 
 from quant.fakequant import quantize_weight, scale_for
-from quant.modules import ExecState, Fp16AttentionMatmul, Fp16Linear, Fp32Linear, Int8Linear
+from quant.modules import ExecState, Fp16AttentionMatmul, Fp16Linear, Fp32Linear, Int8Linear, Int8WeightLinear
 from quant.policy import PrecisionPolicy
 from teacher.attention import AttentionMatmul
 from teacher.config import ModelConfig
@@ -32,7 +33,12 @@ def _linear_names(model: nn.Module) -> set[str]:
     return {n for n, m in model.named_modules() if isinstance(m, nn.Linear)}
 
 
-def _param_precision(name: str, policy: PrecisionPolicy) -> str:
+BASIS = "normalizer.traj_basis"   # the trajectory whitening basis: stored at the precision it needs (quantize measures it)
+
+
+def _param_precision(name: str, policy: PrecisionPolicy, basis: str = "fp32") -> str:
+    if name == BASIS:
+        return basis
     if name.startswith(FP32_PARAMS[0]) or name.endswith(FP32_PARAMS[1]):
         return "fp32"
     group = "params.encoder" if name.startswith("encoder.") else "params.denoiser"
@@ -42,9 +48,12 @@ def _param_precision(name: str, policy: PrecisionPolicy) -> str:
 _DT = {"fp16": torch.float16, "fp32": torch.float32}
 
 
-def pack(student: SDDPlanner, policy: PrecisionPolicy, qparams: dict | None = None) -> dict[str, torch.Tensor]:
+def pack(student: SDDPlanner, policy: PrecisionPolicy, qparams: dict | None = None, basis: str = "fp32") -> dict[str, torch.Tensor]:
     """The artifact's tensors for `student` under `policy`. qparams[name] = {"input_scale": (S,),
-    "weight_range": (N,)} for every INT8 layer (from calibration)."""
+    "weight_range": (N,)} for every INT8 layer (from calibration); `basis` the storage precision
+    of the trajectory basis (fp32 | fp16; it is computed with in FP32 after loading)."""
+    if basis not in _DT:
+        raise ValueError(f"basis precision must be fp16 or fp32, got {basis!r}")
     policy.check_model(student)
     qparams = qparams or {}
     out: dict[str, torch.Tensor] = {}
@@ -67,6 +76,11 @@ def pack(student: SDDPlanner, policy: PrecisionPolicy, qparams: dict | None = No
             out[f"{name}.bias"] = b
             if qparams[name].get("smooth") is not None:
                 out[f"{name}.input_smooth"] = qparams[name]["smooth"].float()
+        elif prec == "int8w":
+            ws = scale_for(w.abs().amax(dim=1))           # per output channel, the weights' own range
+            out[f"{name}.weight_int8"] = quantize_weight(w, ws)
+            out[f"{name}.weight_scale"] = ws
+            out[f"{name}.bias"] = b.to(torch.float16)
         else:
             out[f"{name}.weight"] = w.to(_DT[prec])
             out[f"{name}.bias"] = b.to(_DT[prec])
@@ -74,7 +88,7 @@ def pack(student: SDDPlanner, policy: PrecisionPolicy, qparams: dict | None = No
         owner = key.rsplit(".", 1)[0]
         if owner in lin:
             continue
-        out[key] = v.detach().cpu().to(_DT[_param_precision(key, policy)]) if v.is_floating_point() else v.detach().cpu()
+        out[key] = v.detach().cpu().to(_DT[_param_precision(key, policy, basis)]) if v.is_floating_point() else v.detach().cpu()
     return out
 
 
@@ -98,6 +112,8 @@ def make_linear(name: str, packed: dict, policy: PrecisionPolicy, state: ExecSta
         if prec == "int8":
             return Int8Linear(name, state, packed[f"{name}.weight_int8"], packed[f"{name}.weight_scale"],
                               packed[f"{name}.bias"], packed[f"{name}.input_scale"], packed.get(f"{name}.input_smooth"))
+        if prec == "int8w":
+            return Int8WeightLinear(name, state, packed[f"{name}.weight_int8"], packed[f"{name}.weight_scale"], packed[f"{name}.bias"])
         w, b = packed[f"{name}.weight"], packed[f"{name}.bias"]
     except KeyError as e:
         raise ValueError(f"weights lack {e.args[0]} for the {prec} layer {name}") from None

@@ -1,4 +1,4 @@
-"""The deployable's layers: INT8, FP16 and FP32 linear layers and an attention block whose matmuls
+"""The deployable's layers: INT8, weight-only INT8, FP16 and FP32 linear layers and an attention block whose matmuls
 run at a chosen precision (`Fp16AttentionMatmul`), all reading one shared execution state. They
 replace the full-precision model's `nn.Linear` and `AttentionMatmul` modules in place
 (quant/deploy.py): the deployable runs the teacher's and student's forward, not a copy of it.
@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from quant.fakequant import ACT_QMAX, ACT_QMIN, quantize, round_fp16
+from quant.fakequant import ACT_QMAX, ACT_QMIN, dequantize, quantize, round_fp16
 
 INT8_KERNELS = ("emulate", "int")
 FP16_MODES = ("emulate", "fp32", "native")
@@ -111,6 +111,24 @@ class Fp16Linear(DeployLinear):
             return round_fp16(F.linear(round_fp16(x), w, b))
         self.state.record(self.name, "fp32-on-fp16-weights")
         return F.linear(x, w, b)
+
+
+class Int8WeightLinear(Fp16Linear):
+    """Weight-only INT8 (the policy's `int8w`): the weights stored as int8 with a per-output-channel
+    scale, dequantized once when the layer is built to the FP16 weights it computes with (as
+    Fp16Linear, in every FP16 mode): half the FP16 storage, no activation quantization, so the
+    error is the weights' rounding alone (at most s_w / 2 per weight)."""
+
+    storage = "int8"
+
+    def __init__(self, name, state, weight_int8: torch.Tensor, weight_scale: torch.Tensor, bias: torch.Tensor):
+        if weight_int8.dtype != torch.int8:
+            raise ValueError(f"{name}: weight-only INT8 weights must be int8, got {weight_int8.dtype}")
+        if weight_scale.shape != (weight_int8.shape[0],):
+            raise ValueError(f"{name}: {tuple(weight_scale.shape)} weight scales for {weight_int8.shape[0]} output channels")
+        super().__init__(name, state, dequantize(weight_int8, weight_scale.float()[:, None]), bias)
+        self.register_buffer("weight_int8", weight_int8.contiguous())
+        self.register_buffer("weight_scale", weight_scale.float().contiguous())
 
 
 class Int8Linear(DeployLinear):

@@ -14,6 +14,10 @@ precision, while sensitive feature extraction modules were executed in FP16"):
     every softmax and attention matmul                         FP16
     the other parameters (embeddings, LayerNorm, positional and temporal tables; entries
         `params.encoder`, `params.denoiser`)                   FP16 storage
+The quantizer's sensitivity analysis then stores the FP16 linear layers that tolerate it as
+weight-only INT8 (`int8w`: int8 weights with per-output-channel scales, dequantized to FP16 and
+computed in FP16), within the same ADE budget: the deployable's weights shrink without
+quantizing those layers' activations.
 Anything not a linear layer or attention op (LayerNorm, GELU, the spatio-temporal factor products)
 computes in FP32 on those FP16-stored parameters. The normaliser's statistics and the learnable
 kappa stay FP32.
@@ -29,7 +33,7 @@ from torch import nn
 
 from teacher.attention import MultiHeadAttention
 
-PRECISIONS = ("int8", "fp16", "fp32")
+PRECISIONS = ("int8", "int8w", "fp16", "fp32")   # int8w: weight-only INT8 (per-channel), FP16 compute
 LINEAR, MATMUL, PARAMS = "linear", "matmul", "params"
 PARAM_GROUPS = ("params.encoder", "params.denoiser")   # the non-linear parameters of each part (storage precision)
 _INT8_PATTERN = re.compile(r"^denoiser\.blocks\.\d+\.(self_attn\.(q|k|v|out)_proj|cross_attn\.(q|k|v|out)_proj|ff\.fc[12]|ada)$")
@@ -65,8 +69,8 @@ class PrecisionPolicy:
         for name, p in self.entries.items():
             if p not in PRECISIONS:
                 raise ValueError(f"{name}: unknown precision {p!r} (choose from {', '.join(PRECISIONS)})")
-            if self.kinds.get(name) in (MATMUL, PARAMS) and p == "int8":
-                raise ValueError(f"{name}: {self.kinds[name]} entries are fp16 or fp32, not int8")
+            if self.kinds.get(name) in (MATMUL, PARAMS) and p in ("int8", "int8w"):
+                raise ValueError(f"{name}: {self.kinds[name]} entries are fp16 or fp32, not {p}")
         if set(self.entries) != set(self.kinds):
             raise ValueError("policy entries and kinds disagree")
 

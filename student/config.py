@@ -12,7 +12,8 @@ from teacher.train import TrainConfig, _from, read_preset
 from toolchain.errors import InputError
 
 PRESETS = ("smoke", "default", "paper")
-SIZE_KEYS = ("d_model", "heads", "st_layers", "agent_layers", "fusion_layers", "denoiser_layers", "chunk",
+SIZE_KEYS = ("d_model", "heads", "st_layers", "agent_layers", "fusion_layers", "denoiser_layers", "denoiser_d_model",
+             "denoiser_heads", "chunk",
              "attention", "kappa_init", "gamma", "time_stride")
 
 

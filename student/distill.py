@@ -98,19 +98,22 @@ def relative_error(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tenso
 
 
 class Projections(nn.Module):
-    """Student width -> teacher width, for z_style and each student denoiser block; initialised to
-    the weight-selection correspondence (student channel i <-> teacher channel i) when the student
-    was initialised from the teacher."""
+    """Student width -> teacher width, for z_style (the encoders' widths) and each student denoiser
+    block (the denoisers' widths); initialised to the weight-selection correspondence (student
+    channel i <-> teacher channel i) when the student was initialised from the teacher."""
 
-    def __init__(self, d_s: int, d_t: int, blocks: int, selection_init: bool):
+    def __init__(self, d_s: int, d_t: int, blocks: int, selection_init: bool,
+                 den_s: int | None = None, den_t: int | None = None):
         super().__init__()
+        den_s, den_t = den_s or d_s, den_t or d_t
         self.z = nn.Linear(d_s, d_t)
-        self.blocks = nn.ModuleList(nn.Linear(d_s, d_t) for _ in range(blocks))
+        self.blocks = nn.ModuleList(nn.Linear(den_s, den_t) for _ in range(blocks))
         if selection_init:
             for lin in [self.z, *self.blocks]:
+                n = min(lin.in_features, lin.out_features)
                 with torch.no_grad():
                     lin.weight.zero_()
-                    lin.weight[:min(d_s, d_t), :min(d_s, d_t)] = torch.eye(min(d_s, d_t))
+                    lin.weight[:n, :n] = torch.eye(n)
                     lin.bias.zero_()
 
 
@@ -306,7 +309,8 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
     cache_root = Path(cache_dir) if cache_dir is not None else Path(out_dir) / "cache"
     pool, cache = teacher_pool(teacher, teacher_dir, tmeta, data_dir, train_ds, schedule, cfg, dcfg, block_map, tsampler,
                                cache_root, dev, quiet or not dist_info.main)
-    proj = Projections(student.cfg.d_model, teacher.cfg.d_model, len(student.denoiser.blocks), dcfg.init == "teacher").to(dev)
+    proj = Projections(student.cfg.d_model, teacher.cfg.d_model, len(student.denoiser.blocks), dcfg.init == "teacher",
+                       student.cfg.den_dim, teacher.cfg.den_dim).to(dev)
     tap = BlockTap(list(student.denoiser.blocks))
     sampler = DDIMSampler(schedule, eta=0.0, spacing=dcfg.ddim_spacing)
     sampler.set_timesteps(timesteps=timesteps)

@@ -8,6 +8,9 @@ inputs) the student, of size c * D_s + r, takes the first D_s entries of every c
 ones; heads are contiguous in the width, so the first D_s columns are whole heads when the head
 width matches. Stacked layers are mapped by depth: student block j of L_s takes teacher block
 round((j + 1) L_t / L_s) - 1, so the last student block starts from the last teacher block.
+The denoiser's parameters are selected along its own width (`denoiser_d_model`, which a student
+may set narrower than its encoder's): its inputs from z_style keep the encoder's width, so an
+encoder kept at the teacher's width is copied whole and only the denoiser is selected.
 Anything that fits none of these starts from its fresh initialisation (reported).
 """
 
@@ -46,7 +49,8 @@ def _teacher_name(name: str, maps: dict[str, list[int]]) -> str:
 
 def init_from_teacher(student: torch.nn.Module, teacher: torch.nn.Module) -> dict:
     """Copy / select the teacher's weights into the student in place; returns what was done."""
-    d_s, d_t = student.cfg.d_model, teacher.cfg.d_model
+    widths = {"": (student.cfg.d_model, teacher.cfg.d_model),                # the encoder's
+              "denoiser.": (student.cfg.den_dim, teacher.cfg.den_dim)}
     maps = {}
     for prefix in LAYER_LISTS:
         ls, lt = _get(student, prefix), _get(teacher, prefix)
@@ -66,6 +70,7 @@ def init_from_teacher(student: torch.nn.Module, teacher: torch.nn.Module) -> dic
             new[name] = tv.clone()
             report["copied"].append(name)
             continue
+        d_s, d_t = widths["denoiser." if name.startswith("denoiser.") else ""]
         idx = [_dim_index(nt, ns, d_t, d_s) for nt, ns in zip(tv.shape, v.shape)]
         if any(i is None for i in idx):
             report["fresh"].append(name)

@@ -16,6 +16,8 @@ class ModelConfig:
     agent_layers: int = 1         # distance-aware multi-head self-attention blocks over agents
     fusion_layers: int = 1        # self-attention over all scene tokens (multi-source fusion)
     denoiser_layers: int = 3      # adaLN transformer blocks of eps_theta
+    denoiser_d_model: int = 0     # the denoiser's width (0: d_model); a student narrower in the
+    denoiser_heads: int = 0       # denoiser than in the encoder reads z_style through its projections
     chunk: int = 5                # waypoints per denoiser token (50 waypoints -> 10 tokens)
     attention: str = "learnable"  # uniform | static | learnable (distance-aware attention variant)
     kappa_init: float = 0.1       # section IV-B: kappa initialised at 0.1, constrained to (0, 1]
@@ -41,6 +43,10 @@ class ModelConfig:
     def __post_init__(self):
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by heads {self.heads}")
+        if min(self.denoiser_d_model, self.denoiser_heads) < 0:
+            raise ValueError("denoiser_d_model and denoiser_heads must be >= 0 (0: the encoder's)")
+        if self.den_dim % self.den_heads:
+            raise ValueError(f"denoiser width {self.den_dim} must be divisible by its heads {self.den_heads}")
         if self.future % self.chunk:
             raise ValueError(f"future {self.future} must be divisible by chunk {self.chunk}")
         if self.ego_state not in ("speed", "full"):
@@ -70,6 +76,15 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown model config keys {sorted(unknown)}")
         return cls(**d)
+
+    @property
+    def den_dim(self) -> int:
+        """The denoiser's width: denoiser_d_model, or the encoder's d_model when 0."""
+        return self.denoiser_d_model or self.d_model
+
+    @property
+    def den_heads(self) -> int:
+        return self.denoiser_heads or self.heads
 
     @property
     def encoder_steps(self) -> int:

@@ -25,12 +25,12 @@ from teacher.config import ModelConfig
 
 
 class AdaLNBlock(nn.Module):
-    def __init__(self, dim: int, heads: int):
+    def __init__(self, dim: int, heads: int, kv_dim: int | None = None):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
         self.self_attn = MultiHeadAttention(dim, heads)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
-        self.cross_attn = MultiHeadAttention(dim, heads)
+        self.cross_attn = MultiHeadAttention(dim, heads, kv_dim)   # keys / values from z_style
         self.norm3 = nn.LayerNorm(dim, elementwise_affine=False)
         self.ff = FeedForward(dim)
         self.ada = nn.Linear(dim, 9 * dim)       # shift, scale, gate for the three branches
@@ -57,17 +57,17 @@ class AdaLNBlock(nn.Module):
 class Denoiser(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        D = cfg.d_model
+        D, E = cfg.den_dim, cfg.d_model          # the denoiser's width, the encoder's (z_style's)
         self.cfg = cfg
         self.chunk = cfg.chunk
         self.n_tok = cfg.future // cfg.chunk
         self.in_proj = nn.Linear(2 * cfg.chunk, D)
         self.pos = nn.Parameter(torch.randn(self.n_tok, D) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
-        self.z_proj = nn.Linear(D, D)
-        self.style_proj = nn.Linear(D, D)
-        self.route_proj = nn.Linear(D, D) if cfg.route_token else None   # the route ahead, straight into adaLN
-        self.blocks = nn.ModuleList(AdaLNBlock(D, cfg.heads) for _ in range(cfg.denoiser_layers))
+        self.z_proj = nn.Linear(E, D)
+        self.style_proj = nn.Linear(E, D)
+        self.route_proj = nn.Linear(E, D) if cfg.route_token else None   # the route ahead, straight into adaLN
+        self.blocks = nn.ModuleList(AdaLNBlock(D, cfg.den_heads, E) for _ in range(cfg.denoiser_layers))
         self.final_norm = nn.LayerNorm(D, elementwise_affine=False)
         self.final_ada = nn.Linear(D, 2 * D)
         self.out_proj = nn.Linear(D, 2 * cfg.chunk)
@@ -88,7 +88,7 @@ class Denoiser(nn.Module):
         """x_t (B*K, F, 2) normalised trajectories; t (B*K,) integer timesteps, or (1,) / () one
         timestep for every row -> eps (B*K, F, 2)."""
         BK, F, _ = x_t.shape
-        B, D, n = prep["c"].shape[0], self.cfg.d_model, self.n_tok
+        B, D, n = prep["c"].shape[0], self.cfg.den_dim, self.n_tok
         K = BK // B
         h = self.in_proj(x_t.reshape(BK, n, 2 * self.chunk)) + self.pos
         temb = self.t_mlp(sinusoidal(t.reshape(-1), D))                            # (B*K or 1, D)

@@ -85,21 +85,32 @@ def _from(cls, d: dict, where: str):
 
 def read_preset(package: str, name: str | None, path: str | Path | None, presets: tuple[str, ...] = PRESETS,
                 label: str = "preset") -> tuple[dict, str]:
-    """(the parsed TOML, where it came from) of a shipped preset of `package` or of a file."""
-    if path is not None:
-        where = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as e:
-            raise InputError(path, f"cannot read: {e.strerror or e}") from None
-    else:
-        name = name or "default"
-        if name not in presets:
-            raise InputError(None, f"unknown preset {name!r} (choose from {', '.join(presets)})")
-        where = f"{label} {name}"
-        text = resources.files(package).joinpath(f"presets/{name}.toml").read_text()
+    """(the parsed TOML, where it came from) of a shipped preset of `package` (`name`, default
+    "default") with the file `path`, when given, merged over it table by table: a key the file sets
+    replaces the preset's, a key it leaves out keeps the preset's (as `sddt pipeline --config`)."""
+    name = name or "default"
+    if name not in presets:
+        raise InputError(None, f"unknown preset {name!r} (choose from {', '.join(presets)})")
+    shipped = f"{label} {name}"
+    doc = _parse_toml(resources.files(package).joinpath(f"presets/{name}.toml").read_text(), shipped)
+    if path is None:
+        return doc, shipped
+    where = str(path)
     try:
-        return tomllib.loads(text), where
+        text = Path(path).read_text()
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror or e}") from None
+    user = _parse_toml(text, where)
+    for table, keys in user.items():
+        if not isinstance(keys, dict):
+            raise InputError(where, f"{table!r} must be a table")
+        doc[table] = {**doc.get(table, {}), **keys}
+    return doc, where
+
+
+def _parse_toml(text: str, where: str) -> dict:
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise InputError(where, f"is not valid TOML ({e})") from None
 

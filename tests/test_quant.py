@@ -310,8 +310,10 @@ def test_export_load_plan_round_trip(artifact, dataset_dir):
     after, manifest = load_artifact(root / "art")
     assert after.timesteps == manifest["timesteps"] == ddim_timesteps(1000, 15)
     assert set(manifest["files"]) == set(ARTIFACT_FILES)
-    for key in ("sources", "policy", "calibration", "normalization", "versions", "git_commit", "quant_config", "model_config"):
+    for key in ("sources", "policy", "calibration", "normalization", "versions", "git_commit", "quant_config", "model_config", "size"):
         assert manifest[key]
+    size = manifest["size"]
+    assert size["weights_bytes"] == manifest["weights_bytes"] and size["ratio"] == round(size["fp32_student_bytes"] / size["weights_bytes"], 3)
     b = _batch(dataset_dir, 2)
     sched = NoiseSchedule()
     p1 = Planner(before, sched, PlannerConfig(num_candidates=4)).plan(b, seed=1).plan
@@ -358,3 +360,73 @@ def test_quant_config_file(tmp_path):
     p.write_text('[quantize]\ncombine = "median"\n')
     with pytest.raises(InputError):
         load_quant_config(p)
+
+
+# ---- weight-only INT8 and the trajectory basis ----------------------------------------------------------
+def test_weight_only_int8_linear_computes_with_its_dequantized_weights():
+    from quant.fakequant import round_fp16
+    from quant.modules import Int8WeightLinear
+
+    g = torch.Generator().manual_seed(0)
+    w, b, x = torch.randn(6, 10, generator=g), torch.randn(6, generator=g), torch.randn(3, 10, generator=g)
+    s = scale_for(w.abs().amax(1))
+    q = quantize_weight(w, s)
+    for mode in ("emulate", "fp32"):
+        lin = Int8WeightLinear("l", ExecState(fp16=mode), q, s, b)
+        w_hat = round_fp16(dequantize(q, s[:, None]))
+        assert (w_hat - w).abs().le(s[:, None] / 2 + 1e-3 * w.abs()).all()                # s_w / 2 and FP16 rounding
+        ref = torch.nn.functional.linear(round_fp16(x) if mode == "emulate" else x, w_hat, round_fp16(b))
+        out = lin(x)
+        assert torch.allclose(out, round_fp16(ref) if mode == "emulate" else ref, atol=1e-6)
+    with pytest.raises(ValueError, match="int8"):
+        Int8WeightLinear("l", ExecState(), q.float(), s, b)
+
+
+def test_pack_weight_only_layers_and_an_fp16_basis(smoke_model, dataset_dir):
+    from quant.calibrate import build
+    from quant.modules import Int8WeightLinear
+
+    model, meta = smoke_model
+    pol = default_policy(model)
+    fp16 = pol.names("fp16", "linear")
+    pol_w = pol.with_precision(fp16, "int8w")
+    qp = {n: {"input_scale": torch.ones(1), "weight_range": torch.ones(dict(model.named_modules())[n].out_features)}
+          for n in pol.names("int8")}
+    a, b = pack(model, pol, qp), pack(model, pol_w, qp, basis="fp16")
+    nbytes = lambda p: sum(v.numel() * v.element_size() for v in p.values())  # noqa: E731
+    assert b["normalizer.traj_basis"].dtype == torch.float16 and a["normalizer.traj_basis"].dtype == torch.float32
+    assert all(b[f"{n}.weight_int8"].dtype == torch.int8 and f"{n}.weight" not in b for n in fp16)
+    assert nbytes(b) < nbytes(a)
+    dm = build(model, meta["normalization"], pol_w, qp, ddim_timesteps(1000, 15), basis="fp16")
+    assert {n for n, m in dm.named_modules() if isinstance(m, Int8WeightLinear)} == set(fp16)
+    assert dm.normalizer.traj_basis.dtype == torch.float32                                  # computed in FP32
+    with pytest.raises(ValueError, match="basis"):
+        pack(model, pol, qp, basis="int8")
+    with pytest.raises(ValueError, match="not int8w"):
+        pol.with_precision(pol.names(kind="matmul")[:1], "int8w")
+
+
+def test_basis_precision_and_the_weight_only_search(smoke_model, dataset_dir, calibrated):
+    from dataclasses import replace
+
+    from quant.calibrate import basis_precision, weight_only
+
+    model, meta = smoke_model
+    train = DriveDataset(dataset_dir, "train")
+    prec, m = basis_precision(model, train, QuantConfig())
+    assert prec == ("fp16" if m["fp16_mean_ade_m"] <= m["tolerance_mean_ade_m"] else "fp32") and m["trajectories"] == len(train)
+    assert basis_precision(model, train, replace(TINY, budget_ade=1e-12))[0] == "fp32"
+    policy, q, _, ts = calibrated
+    loose = replace(TINY, budget_ade=100.0)
+    pol, rep = weight_only(model, meta["normalization"], policy, q, NoiseSchedule(), train, loose, ts, quiet=True)
+    assert rep["met"] and rep["kept_fp16"] == [] and set(rep["int8w"]) == set(policy.names("fp16", "linear"))
+    assert rep["per_layer"] == {} and pol.names("int8") == policy.names("int8")   # all at once met it: no ranking
+    # a budget between the INT8 policy's ADE and the all-int8w one: the ranking and the fallback run
+    start, full = rep["start"]["median_ade"], rep["search"][0]["median_ade"]
+    if full > start:
+        mid = replace(TINY, budget_ade=(start + full) / 2)
+        pol, rep = weight_only(model, meta["normalization"], policy, q, NoiseSchedule(), train, mid, ts, quiet=True)
+        assert set(rep["per_layer"]) == set(policy.names("fp16", "linear")) and rep["kept_fp16"] == rep["ranking"][:len(rep["kept_fp16"])]
+        assert rep["met"] and all(pol[n] == "fp16" for n in rep["kept_fp16"])
+    pol, rep = weight_only(model, meta["normalization"], policy, q, NoiseSchedule(), train, TINY, ts, quiet=True)
+    assert rep["skipped"] and pol == policy                                   # the INT8 policy alone misses 1e-9 m

@@ -244,3 +244,45 @@ def test_report_counts_flops(teacher, smoke_distill):
     f = rep["fidelity"]
     assert f["scenes"] == 4 and f["student_ddim15_vs_teacher_ddim15"]["ade"] >= 0
     json.dumps(rep, allow_nan=False)
+
+
+def test_a_student_keeps_the_teachers_encoder_with_a_narrower_denoiser(teacher):
+    """denoiser_d_model / denoiser_heads: the encoder at the teacher's width is copied whole, only
+    the denoiser is selected (along its own width), and the student plans at the narrower width."""
+    t, meta, _ = teacher
+    dd = t.cfg.d_model // 2
+    cfg = student_config(t.cfg, {"denoiser_d_model": dd, "denoiser_heads": 1, "denoiser_layers": 1})
+    assert cfg.den_dim == dd and cfg.d_model == t.cfg.d_model and cfg.den_heads == 1
+    s = SDDPlanner(cfg, meta["normalization"])
+    rep = init_from_teacher(s, t)
+    assert rep["fresh"] == []
+    te = t.encoder.state_dict()
+    assert all(torch.equal(v, te[k]) for k, v in s.encoder.state_dict().items())          # copied whole
+    dt = t.cfg.d_model
+    wt, ws = t.denoiser.blocks[-1].ada.weight, s.denoiser.blocks[0].ada.weight             # (9 D, D) chunks
+    for c in range(9):
+        assert torch.equal(ws[c * dd:(c + 1) * dd], wt[c * dt:c * dt + dd, :dd])
+    assert tuple(s.denoiser.blocks[0].cross_attn.k_proj.weight.shape) == (dd, dt)          # reads z_style at D_enc
+    assert torch.equal(s.denoiser.z_proj.weight, t.denoiser.z_proj.weight[:dd])
+    b = DriveDataset(meta["dataset"]["path"], "val").gather(np.arange(2))
+    with torch.no_grad():
+        e = s(torch.randn(2, cfg.future, 2), torch.tensor([10, 900]), b)
+    assert e.shape == (2, cfg.future, 2) and torch.isfinite(e).all()
+    p = Projections(cfg.d_model, dt, 1, True, cfg.den_dim, t.cfg.den_dim)
+    assert p.z.weight.shape == (dt, dt) and p.blocks[0].weight.shape == (dt, dd)
+    with pytest.raises(InputError, match="divisible"):
+        student_config(t.cfg, {"denoiser_d_model": 10, "denoiser_heads": 3})
+
+
+def test_a_config_file_merges_over_the_preset(tmp_path):
+    """`sddt distill --preset P --config F`: F's keys replace P's, the keys F leaves out keep P's
+    (a file with only [distill] no longer gives a teacher-sized student)."""
+    p = tmp_path / "d.toml"
+    p.write_text("[distill]\nw_traj = 1.0\n[student]\ndenoiser_d_model = 8\n")
+    base_sizes, base_t, base_d = load_distill_preset("smoke")
+    sizes, tcfg, dcfg = load_distill_preset("smoke", p)
+    assert dcfg.w_traj == 1.0 and dcfg.traj_every == base_d.traj_every and tcfg == base_t
+    assert sizes == {**base_sizes, "denoiser_d_model": 8}
+    p.write_text("[distill]\nw_trajj = 1.0\n")
+    with pytest.raises(InputError, match="unknown"):
+        load_distill_preset("smoke", p)

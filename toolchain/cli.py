@@ -228,7 +228,7 @@ def cmd_quantize(args) -> int:
     s = quantize(args.student, args.data, args.out, cfg, quiet=args.quiet)
     f = s["fidelity"]["emulated_vs_fp32_student"]
     c = s["precision_counts"]
-    _emit(args, s, f"quantized in {s['wall_s']} s: {c['int8']} linear layers INT8, {c['fp16']} FP16"
+    _emit(args, s, f"quantized in {s['wall_s']} s: {c['int8']} linear layers INT8, {c['int8w']} weight-only INT8, {c['fp16']} FP16"
                    + (f" ({len(s['sensitivity_fp16_fallback'])} moved to FP16 by the sensitivity analysis)" if s["sensitivity_fp16_fallback"] else "")
                    + f"; selected plan vs FP32 student on {s['fidelity']['scenes']} val scenes: median ADE {f['ade']['median']} m, "
                      f"FDE {f['fde']['median']} m; weights {s['size']['ratio']}x smaller; report: {s['report']}")
@@ -1026,7 +1026,8 @@ def _run_args(p, lands: str, presets_help: str, tables: str, data_required: bool
                                                                  "; default: the one the teacher's checkpoint records"))
     p.add_argument("--out", type=Path, required=True, help=f"run directory; {lands} lands in OUT/model")
     p.add_argument("--preset", choices=("smoke", "default", "paper"), default="default", help=presets_help)
-    p.add_argument("--config", type=Path, default=None, help=f"a TOML file with {tables} tables instead of a preset")
+    p.add_argument("--config", type=Path, default=None, help=f"a TOML file with {tables} tables merged over --preset's, key by key "
+                   "(a key the file leaves out keeps the preset's value)")
     p.add_argument("--steps", type=_positive(int), default=None, help="override the number of optimizer steps")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in OUT (bit for bit)")
 

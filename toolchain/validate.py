@@ -271,6 +271,9 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     latency["paper_table_vi_ms"] = TABLE_VI
     report = {"kind": "sdd-validate-report", "artifact": {"path": str(artifact), "manifest_sha256": manifest["manifest_sha256"],
                                                          "weights_bytes": manifest["files"]["weights.safetensors"]["bytes"],
+                                                         # FP32 student bytes / the deployable's tensor bytes (None: an
+                                                         # artifact exported before the manifest recorded it)
+                                                         "size_ratio": (manifest.get("size") or {}).get("ratio"),
                                                          "ddim_steps": len(deploy.timesteps), "timesteps": deploy.timesteps,
                                                          "planner": {"candidates": K, "guidance": pcfg.guidance.mode,
                                                                      "selection": pcfg.selection.mode}},

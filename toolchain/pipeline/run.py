@@ -257,7 +257,8 @@ class QuantizeStage(Stage):
 
         s = quantize(self.path("distill", "model"), self.path("data", "dataset"), self.out, self._qcfg(), quiet=quiet)
         f = s["fidelity"]["emulated_vs_fp32_student"]
-        return {"int8_layers": s["precision_counts"]["int8"], "fp16_layers": s["precision_counts"]["fp16"],
+        return {"int8_layers": s["precision_counts"]["int8"], "int8w_layers": s["precision_counts"]["int8w"],
+                "fp16_layers": s["precision_counts"]["fp16"],
                 "ade_to_student_median_m": f["ade"]["median"], "size_ratio": s["size"]["ratio"]}
 
 
@@ -269,7 +270,7 @@ class ExportStage(Stage):
 
         s = export(self.path("quantize"), self.out, quiet=quiet)
         m = json.loads((self.out / "manifest.json").read_text())
-        return {"weights_bytes": s["files"]["weights.safetensors"], "ddim_steps": len(m["timesteps"]),
+        return {"weights_bytes": s["files"]["weights.safetensors"], "size_ratio": m["size"]["ratio"], "ddim_steps": len(m["timesteps"]),
                 "manifest_sha256": m["manifest_sha256"][:16]}
 
 
