@@ -143,6 +143,20 @@ def basis_precision(student, ds, cfg: QuantConfig) -> tuple[str, dict]:
                   "bytes": int(basis.numel() * (2 if prec == "fp16" else 4))}
 
 
+def _fall_back(cur: PrecisionPolicy, order: list[str], med: float, budget: float, median_ade, key: str):
+    """Move the layers of `order` to FP16 one at a time until the median ADE meets the budget.
+    -> (the policy, the layers moved, one search record per move, the last median ADE)."""
+    moved, steps = [], []
+    for n in order:
+        if med <= budget:
+            break
+        moved.append(n)
+        cur = cur.with_precision(n, "fp16")
+        med, mean = median_ade(cur)
+        steps.append({key: list(moved), "median_ade": round(med, 5), "mean_ade": round(mean, 5)})
+    return cur, moved, steps, med
+
+
 @torch.no_grad()
 def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, schedule: NoiseSchedule, ds, cfg: QuantConfig,
                 timesteps: list[int], quiet: bool = False) -> tuple[PrecisionPolicy, dict]:
@@ -169,15 +183,9 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
     cur = policy
     med, mean = median_ade(cur)
     search = [{"fp16_fallback": [], "median_ade": round(med, 5), "mean_ade": round(mean, 5)}]
-    moved = []
     prog.total = prog.n + len(idx) * len(order)
-    for n in order:
-        if med <= cfg.budget_ade:
-            break
-        moved.append(n)
-        cur = cur.with_precision(n, "fp16")
-        med, mean = median_ade(cur)
-        search.append({"fp16_fallback": list(moved), "median_ade": round(med, 5), "mean_ade": round(mean, 5)})
+    cur, moved, steps, med = _fall_back(cur, order, med, cfg.budget_ade, median_ade, "fp16_fallback")
+    search += steps
     prog.close()
     analysis = {"scenes": int(len(idx)), "split": "train", "metric": "ADE (m) of the selected plan vs the FP32 student, same noise",
                 "budget_median_ade": cfg.budget_ade, "met": med <= cfg.budget_ade, "per_layer": per_layer,
@@ -213,20 +221,15 @@ def weight_only(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
     cur = policy.with_precision(cand, "int8w")
     med, mean = median_ade(cur)
     search = [{"fp16": [], "median_ade": med, "mean_ade": mean}]
-    back, per_layer, order = [], {}, []
+    per_layer, order = {}, []
     if med > cfg.budget_ade:          # only then is the per-layer ranking needed (one pass per layer)
         for n in cand:
             lm, lmean = median_ade(fp32.with_precision(n, "int8w"), "fp32")
             per_layer[n] = {"median_ade": lm, "mean_ade": lmean}
         order = sorted(cand, key=lambda n: (-per_layer[n]["median_ade"], -per_layer[n]["mean_ade"], n))
         prog.total = prog.n + len(idx) * len(order)
-    for n in order:
-        if med <= cfg.budget_ade:
-            break
-        back.append(n)
-        cur = cur.with_precision(n, "fp16")
-        med, mean = median_ade(cur)
-        search.append({"fp16": list(back), "median_ade": med, "mean_ade": mean})
+    cur, back, steps, med = _fall_back(cur, order, med, cfg.budget_ade, median_ade, "fp16")
+    search += steps
     prog.close()
     return cur, {**analysis, "per_layer": per_layer, "ranking": order, "search": search, "kept_fp16": back,
                  "int8w": cur.names("int8w"), "met": med <= cfg.budget_ade}
