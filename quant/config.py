@@ -36,6 +36,9 @@ class QuantConfig:
     report_scenes: int = 64          # val scenes of the final fidelity report
 
     def __post_init__(self):
+        for name in ("sensitivity", "weight_only"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.combine not in COMBINE_RULES:
             raise ValueError(f"combine must be one of {COMBINE_RULES}, got {self.combine!r}")
         if self.weight_observer not in ("minmax", "mse"):

@@ -41,6 +41,13 @@ class ModelConfig:
     route_points: int = 16
 
     def __post_init__(self):
+        for f in fields(self):                 # a TOML value of the wrong type is bad input, not a crash
+            v, d = getattr(self, f.name), f.default
+            ok = (isinstance(v, bool) if isinstance(d, bool) else
+                  isinstance(v, (int, float)) and not isinstance(v, bool) if isinstance(d, float) else
+                  isinstance(v, int) and not isinstance(v, bool) if isinstance(d, int) else isinstance(v, type(d)))
+            if not ok:
+                raise ValueError(f"{f.name} must be {type(d).__name__}, got {v!r}")
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by heads {self.heads}")
         if min(self.denoiser_d_model, self.denoiser_heads) < 0:

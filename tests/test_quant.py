@@ -357,6 +357,9 @@ def test_quant_config_file(tmp_path):
     p.write_text('[quantize]\ncalib_scene = 3\n')
     with pytest.raises(InputError, match="unknown quantize keys"):
         load_quant_config(p)
+    p.write_text('[quantize]\nweight_only = "yes"\n')
+    with pytest.raises(InputError, match="weight_only must be true or false"):
+        load_quant_config(p)
     p.write_text('[quantize]\ncombine = "median"\n')
     with pytest.raises(InputError):
         load_quant_config(p)

@@ -272,6 +272,8 @@ def test_a_student_keeps_the_teachers_encoder_with_a_narrower_denoiser(teacher):
     assert p.z.weight.shape == (dt, dt) and p.blocks[0].weight.shape == (dt, dd)
     with pytest.raises(InputError, match="divisible"):
         student_config(t.cfg, {"denoiser_d_model": 10, "denoiser_heads": 3})
+    with pytest.raises(InputError, match="denoiser_d_model must be int"):
+        student_config(t.cfg, {"denoiser_d_model": "x"})
 
 
 def test_a_config_file_merges_over_the_preset(tmp_path):
