@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from quant.calibrate import basis_precision, calibrate, fidelity, sensitivity, weight_only
+from quant.calibrate import basis_precision, calibrate, fidelity, reference_plans, sensitivity, weight_only
 from quant.config import QuantConfig
 from quant.deploy import DeployModel, pack
 from quant.modules import Int8Linear
@@ -171,9 +171,10 @@ def quantize(student_path: str | Path, data_dir: str | Path | None, out_dir: str
     basis, basis_m = basis_precision(student, train, cfg)
     sens = wonly = None
     if cfg.sensitivity:
-        policy, sens = sensitivity(student, norm, policy, qparams, schedule, train, cfg, timesteps, quiet)
+        ref = reference_plans(student, schedule, train, cfg, timesteps)   # both searches' reference, planned once
+        policy, sens = sensitivity(student, norm, policy, qparams, schedule, train, cfg, timesteps, quiet, ref)
         if cfg.weight_only:
-            policy, wonly = weight_only(student, norm, policy, qparams, schedule, train, cfg, timesteps, basis, quiet)
+            policy, wonly = weight_only(student, norm, policy, qparams, schedule, train, cfg, timesteps, basis, quiet, ref)
     qparams = {n: q for n, q in qparams.items() if policy[n] == "int8"}
     packed = pack(student, policy, qparams, basis)
     deploy = DeployModel.from_packed(student.cfg, norm, packed, policy, timesteps)

@@ -158,15 +158,22 @@ def _fall_back(cur: PrecisionPolicy, order: list[str], med: float, budget: float
 
 
 @torch.no_grad()
+def reference_plans(student, schedule: NoiseSchedule, ds, cfg: QuantConfig, timesteps: list[int], progress=None) -> torch.Tensor:
+    """The FP32 student's selected plans on the sensitivity scenes, the searches' reference."""
+    idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
+    return plan_scenes(student, schedule, planner_config(cfg, timesteps), ds, idx, cfg.calib_batch, cfg.seed + 10_000, progress)
+
+
+@torch.no_grad()
 def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, schedule: NoiseSchedule, ds, cfg: QuantConfig,
-                timesteps: list[int], quiet: bool = False) -> tuple[PrecisionPolicy, dict]:
-    """-> (the policy after the FP16 fallback, the analysis)."""
+                timesteps: list[int], quiet: bool = False, ref: torch.Tensor | None = None) -> tuple[PrecisionPolicy, dict]:
+    """-> (the policy after the FP16 fallback, the analysis). `ref`: reference_plans, when already made."""
     idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
     pcfg = planner_config(cfg, timesteps)
     int8 = policy.names("int8")
     fp32 = default_policy(student, all_fp32=True)
-    prog = Progress(len(idx) * (len(int8) + 3), "sensitivity", unit="plans", quiet=quiet)
-    ref = plan_scenes(student, schedule, pcfg, ds, idx, cfg.calib_batch, cfg.seed + 10_000, prog)
+    prog = Progress(len(idx) * (len(int8) + (2 if ref is not None else 3)), "sensitivity", unit="plans", quiet=quiet)
+    ref = reference_plans(student, schedule, ds, cfg, timesteps, prog) if ref is None else ref
 
     def median_ade(pol):
         plans = plan_scenes(build(student, norm, pol, qparams, timesteps), schedule, pcfg, ds, idx, cfg.calib_batch,
@@ -196,14 +203,16 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
 
 @torch.no_grad()
 def weight_only(student, norm: dict, policy: PrecisionPolicy, qparams: dict, schedule: NoiseSchedule, ds, cfg: QuantConfig,
-                timesteps: list[int], basis: str = "fp32", quiet: bool = False) -> tuple[PrecisionPolicy, dict]:
-    """-> (the policy with the FP16 linear layers that tolerate it in int8w, the analysis)."""
+                timesteps: list[int], basis: str = "fp32", quiet: bool = False,
+                ref: torch.Tensor | None = None) -> tuple[PrecisionPolicy, dict]:
+    """-> (the policy with the FP16 linear layers that tolerate it in int8w, the analysis). `ref`:
+    reference_plans, when already made (the sensitivity analysis's)."""
     idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
     pcfg = planner_config(cfg, timesteps)
     cand = policy.names("fp16", "linear")
     fp32 = default_policy(student, all_fp32=True)
-    prog = Progress(len(idx) * 3, "weight-only INT8", unit="plans", quiet=quiet)
-    ref = plan_scenes(student, schedule, pcfg, ds, idx, cfg.calib_batch, cfg.seed + 10_000, prog)
+    prog = Progress(len(idx) * (2 if ref is not None else 3), "weight-only INT8", unit="plans", quiet=quiet)
+    ref = reference_plans(student, schedule, ds, cfg, timesteps, prog) if ref is None else ref
 
     def median_ade(pol, b=basis):
         plans = plan_scenes(build(student, norm, pol, qparams, timesteps, basis=b), schedule, pcfg, ds, idx,

@@ -119,8 +119,6 @@ class Int8WeightLinear(Fp16Linear):
     Fp16Linear, in every FP16 mode): half the FP16 storage, no activation quantization, so the
     error is the weights' rounding alone (at most s_w / 2 per weight)."""
 
-    storage = "int8"
-
     def __init__(self, name, state, weight_int8: torch.Tensor, weight_scale: torch.Tensor, bias: torch.Tensor):
         if weight_int8.dtype != torch.int8:
             raise ValueError(f"{name}: weight-only INT8 weights must be int8, got {weight_int8.dtype}")
