@@ -38,6 +38,15 @@ class DistillConfig:
     traj_every: int = 4           # a trajectory-matching term every k-th step
     traj_teacher_steps: int = 1000  # the teacher's deterministic (eta = 0) pass over this many steps
     init: str = "teacher"         # teacher (weight selection from the teacher) | random
+    # on-policy distillation (DAgger, student/onpolicy.py): the last rounds x `on_policy_steps` of the
+    # TrainConfig steps; before each round the student drives closed loop on train windows and the
+    # teacher labels the states it visits; those states are a share of every batch after
+    on_policy_rounds: int = 0
+    on_policy_steps: int = 1000
+    on_policy_windows: int = 64   # closed-loop windows of the train logs per round
+    on_policy_seconds: float = 8.0
+    on_policy_every: int = 2      # keep every k-th planning state of a rollout (10 Hz)
+    on_policy_share: float = 0.5  # of each batch, from the on-policy states (all rounds so far)
 
     def __post_init__(self):
         ws = (self.w_eps_teacher, self.w_eps_true, self.w_feat_encoder, self.w_feat_denoiser, self.w_traj)
@@ -49,6 +58,10 @@ class DistillConfig:
             raise ValueError("ddim_steps, pool_views, traj_every and traj_batch must be positive")
         if self.traj_scenes < 0 or not 1 <= self.traj_teacher_steps <= 1000:
             raise ValueError("traj_scenes must be >= 0 and traj_teacher_steps in [1, 1000]")
+        if self.on_policy_rounds < 0 or min(self.on_policy_steps, self.on_policy_windows, self.on_policy_every) < 1:
+            raise ValueError("on_policy_rounds must be >= 0; on_policy_steps, on_policy_windows and on_policy_every positive")
+        if not 0 < self.on_policy_share < 1 or not self.on_policy_seconds >= 1.0:
+            raise ValueError("on_policy_share must be in (0, 1) and on_policy_seconds >= 1")
         if self.init not in ("teacher", "random"):
             raise ValueError("init must be 'teacher' or 'random'")
         if self.ddim_spacing not in ("trailing", "leading", "linspace"):

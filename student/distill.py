@@ -163,6 +163,38 @@ def _load_pool(d: Path) -> Pool | None:
 
 
 @torch.no_grad()
+def teacher_targets(teacher: SDDPlanner, schedule: NoiseSchedule, batches, t: torch.Tensor, eps: torch.Tensor,
+                    block_map: list[int], dev, total: int, label: str, quiet: bool) -> dict[str, torch.Tensor]:
+    """The teacher's targets for views arriving in `batches` (consecutive, `total` in all), each with
+    the draws t (total, R) and eps (total, R, F, 2): eps_teacher (total, R, F, 2), z / z_valid (its
+    encoder tokens, float16) and the mapped block outputs (total, R, nb, tokens, D_t) float16."""
+    R, F = t.shape[1], eps.shape[2]
+    tap = BlockTap([teacher.denoiser.blocks[i] for i in block_map])
+    out: dict[str, list] = {"eps_teacher": [], "z": [], "z_valid": [], "blocks": []}
+    s = 0
+    try:
+        with Progress(total, label, unit="view", quiet=quiet) as bar:
+            for b in batches:
+                b = to_device(b, dev)
+                n = b["style"].shape[0]
+                cond = teacher.encode(b)
+                x0 = teacher.normalizer.traj_to_model(b["ego_future"][..., :2]).repeat_interleave(R, 0)
+                tt, ee = t[s:s + n].reshape(-1).to(dev), eps[s:s + n].reshape(-1, F, 2).to(dev)
+                tap.take()
+                e_t = teacher.eps(schedule.q_sample(x0, tt, ee), tt, teacher.prepare(cond, R))
+                h = torch.stack(tap.take(), 1)                                 # (n R, nb, tokens, D)
+                out["eps_teacher"].append(e_t.view(n, R, F, 2).float().cpu())
+                out["z"].append(cond["z"].half().cpu())
+                out["z_valid"].append(cond["z_valid"].cpu())
+                out["blocks"].append(h.view(n, R, *h.shape[1:]).half().cpu())
+                s += n
+                bar.update(n)
+    finally:
+        tap.close()
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+@torch.no_grad()
 def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSchedule, cfg: TrainConfig,
                dcfg: DistillConfig, block_map: list[int], tsampler: TimestepSampler, dev, quiet: bool) -> Pool:
     N, V, R, F = len(train_ds), dcfg.pool_views, cfg.noise_per_sample, teacher.cfg.future
@@ -176,30 +208,9 @@ def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSched
     dh = torch.randn(P, generator=g) * cfg.perturb_heading * pick
     t = tsampler.sample(P * R, g).view(P, R)
     eps = torch.randn(P, R, F, 2, generator=g)
-    blocks_mod = [teacher.denoiser.blocks[i] for i in block_map]
-    tap = BlockTap(blocks_mod)
-    out_eps, out_z, out_zv, out_blk = [], [], [], []
-    bs = 64
-    try:
-        with Progress(P, "teacher targets", unit="view", quiet=quiet) as bar:
-            for s in range(0, P, bs):
-                sl = slice(s, min(s + bs, P))
-                b = apply_perturbation(train_ds.gather(sample[sl].numpy()), dy[sl], dh[sl], cfg.perturb_blend_s)
-                b = to_device(b, dev)
-                n = b["style"].shape[0]
-                cond = teacher.encode(b)
-                x0 = teacher.normalizer.traj_to_model(b["ego_future"][..., :2]).repeat_interleave(R, 0)
-                tt, ee = t[sl].reshape(-1).to(dev), eps[sl].reshape(-1, F, 2).to(dev)
-                tap.take()
-                e_t = teacher.eps(schedule.q_sample(x0, tt, ee), tt, teacher.prepare(cond, R))
-                h = torch.stack(tap.take(), 1)                                 # (n R, nb, tokens, D)
-                out_eps.append(e_t.view(n, R, F, 2).float().cpu())
-                out_z.append(cond["z"].half().cpu())
-                out_zv.append(cond["z_valid"].cpu())
-                out_blk.append(h.view(n, R, *h.shape[1:]).half().cpu())
-                bar.update(n)
-    finally:
-        tap.close()
+    views = (apply_perturbation(train_ds.gather(sample[s:s + 64].numpy()), dy[s:s + 64], dh[s:s + 64], cfg.perturb_blend_s)
+             for s in range(0, P, 64))
+    targets = teacher_targets(teacher, schedule, views, t, eps, block_map, dev, P, "teacher targets", quiet)
     S = min(dcfg.traj_scenes, N) if dcfg.w_traj > 0 else 0
     traj_sample = torch.from_numpy(np.unique(np.linspace(0, N - 1, S).astype(np.int64))) if S else torch.zeros(0, dtype=torch.long)
     S = len(traj_sample)
@@ -214,8 +225,7 @@ def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSched
                 b = to_device(train_ds.gather(idx.numpy()), dev)
                 traj_x0[s:s + len(idx)] = denoise(teacher, sampler, teacher.encode(b), traj_xT[s:s + len(idx)].to(dev)).cpu()
                 bar.update(len(idx))
-    return Pool(sample=sample, dy=dy, dh=dh, t=t, eps=eps, eps_teacher=torch.cat(out_eps), z=torch.cat(out_z),
-                z_valid=torch.cat(out_zv), blocks=torch.cat(out_blk), traj_sample=traj_sample, traj_xT=traj_xT,
+    return Pool(sample=sample, dy=dy, dh=dh, t=t, eps=eps, **targets, traj_sample=traj_sample, traj_xT=traj_xT,
                 traj_x0=traj_x0)
 
 
@@ -268,6 +278,96 @@ def trajectory_loss(student: SDDPlanner, sampler, batch: dict, x_T: torch.Tensor
     return (denoise(student, sampler, student.encode(batch), x_T) - x0_teacher).pow(2).mean()
 
 
+# ---- on-policy rounds (DAgger, student/onpolicy.py) ------------------------------------------------------
+class OnPolicy:
+    """The on-policy states of the rounds reached so far, concatenated (`data`), each with its
+    teacher targets. The rounds take the last rounds * on_policy_steps of the TrainConfig steps (the
+    same budget and learning-rate schedule as without them; the steps before are the same): round r
+    starts at step steps - (rounds - r) * on_policy_steps, where the EMA student
+    of that step drives, the teacher labels; the round is written to OUT/on_policy and a resumed run
+    reads it back instead of driving again."""
+
+    def __init__(self, teacher, tmeta, student, schedule, timesteps, tsampler, block_map, manifest, data_dir: Path,
+                 out_dir: Path, cfg: TrainConfig, dcfg: DistillConfig, dist_info, dev, quiet: bool, resume: bool):
+        from toolchain.diffusion.samplers import SamplerSpec
+        from toolchain.planning.planner import PlannerConfig
+
+        self.teacher, self.tmeta, self.student, self.schedule = teacher, tmeta, student, schedule
+        self.tsampler, self.block_map, self.manifest, self.data_dir, self.out = tsampler, block_map, manifest, data_dir, out_dir
+        self.cfg, self.dcfg, self.dist, self.dev, self.quiet = cfg, dcfg, dist_info, dev, quiet or not dist_info.main
+        self.pcfg = PlannerConfig(sampler=SamplerSpec("ddim", len(timesteps), timesteps=tuple(timesteps)))
+        self.rounds: list[dict[str, torch.Tensor]] = []
+        self.data: dict[str, torch.Tensor] | None = None
+        self.record: list[dict] = []
+        self._scenarios = None
+        if not resume and dist_info.main and (out_dir / "on_policy").is_dir():
+            import shutil
+
+            shutil.rmtree(out_dir / "on_policy")      # a fresh run drives again
+        if dist_info.world > 1:
+            import torch.distributed as tdist
+
+            tdist.barrier()
+
+    def _meta(self, rnd: int) -> dict:
+        key = hashlib.sha256(json.dumps({"teacher": self.tmeta["files"]["model"]["sha256"], "distill": self.dcfg.to_dict(),
+                                         "train": self.cfg.to_dict(), "student": self.student.cfg.to_dict()},
+                                        sort_keys=True, default=str).encode()).hexdigest()[:24]
+        return {"round": rnd, "step": self.start(rnd), "world": self.dist.world, "key": key}
+
+    def start(self, rnd: int) -> int:
+        return self.cfg.steps - (self.dcfg.on_policy_rounds - rnd) * self.dcfg.on_policy_steps
+
+    def before_step(self, step: int, ema: dict) -> None:
+        while len(self.rounds) < self.dcfg.on_policy_rounds and step >= self.start(len(self.rounds)):
+            self.rounds.append(self._round(len(self.rounds), ema))
+            self.data = {k: torch.cat([r[k] for r in self.rounds]) for k in self.rounds[0]}
+
+    def _round(self, rnd: int, ema: dict) -> dict[str, torch.Tensor]:
+        from student import onpolicy
+
+        meta = self._meta(rnd)
+        mine = onpolicy.round_file(self.out, rnd, self.dist.rank)
+        if onpolicy.load_round(mine, meta) is None:
+            self._drive(rnd, ema, mine, meta)
+        if self.dist.world > 1:
+            import torch.distributed as tdist
+
+            tdist.barrier()
+        parts = [onpolicy.load_round(onpolicy.round_file(self.out, rnd, k), meta) for k in range(self.dist.world)]
+        if any(p is None for p in parts):
+            raise InputError(self.out / "on_policy", f"round {rnd} is incomplete; delete the directory and resume")
+        data = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        n = int(data["style"].shape[0])
+        self.record.append({"round": rnd, "step": meta["step"], "states": n,
+                            "windows": len(self._scenarios) if self._scenarios is not None else None})
+        return data
+
+    def _drive(self, rnd: int, ema: dict, path: Path, meta: dict) -> None:
+        from student import onpolicy
+        from toolchain.dataset.features import FeatureConfig
+
+        feats = FeatureConfig(**self.manifest["config"]["features"])
+        if self._scenarios is None:
+            self._scenarios = onpolicy.train_scenarios(self.data_dir, self.manifest, self.dcfg.on_policy_windows,
+                                                       self.dcfg.on_policy_seconds, feats.history)
+        mine = self._scenarios[self.dist.rank::self.dist.world]
+        policy = SDDPlanner(self.student.cfg, self.tmeta["normalization"]).to(self.dev)
+        policy.load_state_dict(ema)
+        policy.eval()
+        states = onpolicy.collect_states(policy, self.schedule, self.pcfg, mine, feats, self.dcfg.on_policy_every,
+                                         self.cfg.seed * 1_000 + rnd, self.quiet)
+        states = onpolicy.label_states(self.teacher, self.schedule, self.pcfg, states, self.quiet)
+        n, R, F = states["style"].shape[0], self.cfg.noise_per_sample, self.teacher.cfg.future
+        g = torch.Generator().manual_seed(int(self.cfg.seed) * 7_000_003 + 31 * rnd + self.dist.rank)
+        t = self.tsampler.sample(n * R, g).view(n, R)
+        eps = torch.randn(n, R, F, 2, generator=g)
+        batches = ({k: v[s:s + 64] for k, v in states.items()} for s in range(0, n, 64))
+        targets = teacher_targets(self.teacher, self.schedule, batches, t, eps, self.block_map, self.dev, n,
+                                  f"on-policy round {rnd}: teacher targets", self.quiet)
+        onpolicy.save_round(path, {**states, "t": t, "eps": eps, **targets}, meta)
+
+
 # ---- the command ---------------------------------------------------------------------------------------
 def build_student(teacher: SDDPlanner, teacher_meta: dict, sizes: dict, dcfg: DistillConfig, seed: int) -> tuple[SDDPlanner, dict]:
     scfg = student_config(teacher.cfg, sizes)
@@ -285,6 +385,11 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
     dev, dist_info = setup_device(device)
     if cfg.batch_size % dist_info.world:
         raise InputError(None, f"batch_size {cfg.batch_size} is not divisible by {dist_info.world} processes")
+    if dcfg.on_policy_rounds and dcfg.on_policy_rounds * dcfg.on_policy_steps >= cfg.steps:
+        raise InputError(None, f"on-policy rounds take the last on_policy_rounds x on_policy_steps "
+                               f"({dcfg.on_policy_rounds} x {dcfg.on_policy_steps}) of the {cfg.steps} steps: fewer, or more steps")
+    if dcfg.on_policy_rounds and cfg.batch_size // dist_info.world < 2:
+        raise InputError(None, "on-policy distillation needs at least 2 samples per process and batch")
     if dist_info.main:    # before the teacher pool, not after the training
         from toolchain.atomic import refuse_foreign
         from toolchain.checkpoint import CHECKPOINT_ENTRIES
@@ -321,15 +426,26 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
          "feat_denoiser": dcfg.w_feat_denoiser}
     traj_per_rank = max(1, dcfg.traj_batch // dist_info.world)
 
+    onp = OnPolicy(teacher, tmeta, student, schedule, timesteps, tsampler, block_map, manifest, Path(data_dir), Path(out_dir),
+                   cfg, dcfg, dist_info, dev, quiet, resume)
+    n_on = max(1, round(per_rank * dcfg.on_policy_share)) if dcfg.on_policy_rounds else 0
+
     def loss_fn(step: int) -> torch.Tensor:
-        views = torch.from_numpy(batch_indices(step, P, cfg.batch_size, cfg.seed))[lo:lo + per_rank]
+        data = onp.data
+        n_log = per_rank - (n_on if data is not None else 0)
+        views = torch.from_numpy(batch_indices(step, P, cfg.batch_size, cfg.seed))[lo:lo + n_log]
         b = apply_perturbation(train_ds.gather(pool.sample[views].numpy()), pool.dy[views], pool.dh[views], cfg.perturb_blend_s)
-        b = to_device(b, dev)
-        terms = distill_losses(student, proj, schedule, b, pool.t[views].reshape(-1).to(dev),
-                               pool.eps[views].reshape(-1, *pool.eps.shape[2:]).to(dev),
-                               pool.eps_teacher[views].reshape(-1, *pool.eps.shape[2:]).to(dev),
-                               pool.z[views].to(dev), pool.z_valid[views].to(dev),
-                               pool.blocks[views].reshape(-1, *pool.blocks.shape[2:]).to(dev), R, tap)
+        parts = [{**b, "t": pool.t[views], "eps": pool.eps[views], "eps_teacher": pool.eps_teacher[views],
+                  "z": pool.z[views], "z_valid": pool.z_valid[views], "blocks": pool.blocks[views]}]
+        if data is not None:        # the on-policy share: states the student visited, labelled by the teacher
+            n = data["style"].shape[0]
+            idx = torch.from_numpy(batch_indices(step, n, n_on * dist_info.world, cfg.seed + 2))
+            idx = idx[dist_info.rank * n_on:(dist_info.rank + 1) * n_on]
+            parts.append({k: data[k][idx] for k in parts[0]})
+        b = to_device({k: torch.cat([p[k] for p in parts]) for k in parts[0]}, dev)
+        terms = distill_losses(student, proj, schedule, b, b["t"].reshape(-1), b["eps"].reshape(-1, *pool.eps.shape[2:]),
+                               b["eps_teacher"].reshape(-1, *pool.eps.shape[2:]), b["z"], b["z_valid"],
+                               b["blocks"].reshape(-1, *pool.blocks.shape[2:]), R, tap)
         loss = sum(w[k] * v for k, v in terms.items() if w[k] > 0)
         if dcfg.w_traj > 0 and S and step % dcfg.traj_every == 0:
             k = step // dcfg.traj_every
@@ -352,11 +468,13 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "dataset": dataset_record(data_dir),
             "teacher_cache": {"key": cache["key"]}}
     try:
-        summary = fit(out=out_dir, model=student, aux=proj, cfg=cfg, meta=meta, loss_fn=loss_fn, val_fn=val_fn,
-                      dist_info=dist_info, dev=dev, resume=resume, quiet=quiet, label="distill",
-                      resume_keys=("model_config", "train_config", "distill_config", "teacher"))
+        summary = fit(out=out_dir, model=student, aux=proj, cfg=cfg, meta=meta, loss_fn=loss_fn, val_fn=val_fn, dist_info=dist_info, dev=dev, resume=resume, quiet=quiet, label="distill",
+                      resume_keys=("model_config", "train_config", "distill_config", "teacher"),
+                      before_step=onp.before_step if dcfg.on_policy_rounds else None)
     finally:
         tap.close()
+    if dcfg.on_policy_rounds:
+        summary["on_policy"] = onp.record
     summary.update(cache=cache, init={k: v for k, v in init.items() if k != "fresh"},
                    init_fresh=init.get("fresh", []), teacher=str(teacher_dir))
     return summary

@@ -19,6 +19,7 @@ from toolchain.dataset.loader import DriveDataset
 from toolchain.diffusion.samplers import DDIMSampler, ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.errors import InputError
+from toolchain.safetensors_io import load as safetensors_load
 
 
 @pytest.fixture(scope="module")
@@ -288,3 +289,68 @@ def test_a_config_file_merges_over_the_preset(tmp_path):
     p.write_text("[distill]\nw_trajj = 1.0\n")
     with pytest.raises(InputError, match="unknown"):
         load_distill_preset("smoke", p)
+
+
+def test_on_policy_rounds_label_the_states_the_student_visits_with_the_teachers_plans(teacher, tmp_path):
+    """DAgger: after the base steps the EMA student drives closed loop on train windows; every kept
+    state carries the teacher planner's plan for it as its ego future, the styles cycle, the round
+    is written under OUT/on_policy, a rerun gives the same weights and a resume reads the round back."""
+    from dataclasses import replace
+
+    from student import onpolicy
+    from toolchain.checkpoint import load_tensors, read_meta
+    from toolchain.diffusion.samplers import SamplerSpec
+    from toolchain.planning.planner import Planner, PlannerConfig
+
+    t, meta, tdir = teacher
+    sizes, tcfg, dcfg = load_distill_preset("smoke")
+    dcfg = replace(dcfg, on_policy_rounds=1, on_policy_steps=6, on_policy_windows=3, on_policy_seconds=2.0, on_policy_every=4)
+    data = meta["dataset"]["path"]
+    s = distill(tdir, data, tmp_path / "a", sizes, tcfg, dcfg, quiet=True, cache_dir=tmp_path / "cache")
+    assert s["steps"] == tcfg.steps                 # the rounds take the last steps of the same budget
+    [rec] = s["on_policy"]
+    assert rec["round"] == 0 and rec["step"] == tcfg.steps - 6 and rec["windows"] == 3
+    assert rec["states"] == 3 * 5                 # 20 steps, every 4th state, 3 windows
+    f = onpolicy.round_file(tmp_path / "a", 0, 0)
+    arrays, _ = safetensors_load(f)
+    st = {k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}
+    assert sorted(set(st["style"].tolist())) == [0, 1, 2]
+    # the oracle: the teacher's planner on the first call's states (3 windows), at its noise seed
+    ts = ddim_timesteps(1000, dcfg.ddim_steps, dcfg.ddim_spacing)
+    planner = Planner(t, NoiseSchedule(), PlannerConfig(sampler=SamplerSpec("ddim", len(ts), timesteps=tuple(ts))))
+    keys = DriveDataset(data, "train").arrays.keys()
+    b = {k: st[k][:3] for k in keys}
+    want = planner.plan(b, style=b["style"], seed=(tcfg.seed * 1_000) * 100_003).plan.float()
+    torch.testing.assert_close(st["ego_future"][:3], want)
+    assert st["eps_teacher"].shape[:2] == st["t"].shape and torch.isfinite(st["eps_teacher"]).all()
+    # deterministic, and a resumed run reads the round back
+    s2 = distill(tdir, data, tmp_path / "b", sizes, tcfg, dcfg, quiet=True, cache_dir=tmp_path / "cache")
+    wa = load_tensors(tmp_path / "a" / "model", "model", read_meta(tmp_path / "a" / "model"))
+    wb = load_tensors(tmp_path / "b" / "model", "model", read_meta(tmp_path / "b" / "model"))
+    assert s2["on_policy"] == s["on_policy"] and all(torch.equal(wa[k], wb[k]) for k in wa)
+    before = f.stat().st_mtime_ns
+    s3 = distill(tdir, data, tmp_path / "a", sizes, replace(tcfg), dcfg, resume=True, quiet=True, cache_dir=tmp_path / "cache")
+    assert s3["resumed_from"] == s3["steps"] and f.stat().st_mtime_ns == before
+
+
+def test_on_policy_refuses_a_train_log_that_changed(teacher, tmp_path):
+    import shutil
+    from dataclasses import replace
+
+    _, meta, tdir = teacher
+    sizes, tcfg, dcfg = load_distill_preset("smoke")
+    src = meta["dataset"]["path"]
+    data = tmp_path / "ds"
+    shutil.copytree(src, data)
+    m = json.loads((data / "manifest.json").read_text())
+    logs = tmp_path / "logs"
+    shutil.copytree(m["logs_dir"], logs)
+    m["logs_dir"] = str(logs)
+    (data / "manifest.json").write_text(json.dumps(m))
+    first = next(s["file"] for s in m["sources"] if s["split"] == "train")
+    with open(logs / first, "ab") as fh:
+        fh.write(b"x")
+    dcfg = replace(dcfg, on_policy_rounds=1, on_policy_steps=2, on_policy_windows=2, on_policy_seconds=2.0)
+    with pytest.raises(InputError, match="SHA-256") as e:
+        distill(tdir, data, tmp_path / "out", sizes, replace(tcfg, steps=4), dcfg, quiet=True, cache_dir=tmp_path / "cache")
+    assert first in str(e.value)

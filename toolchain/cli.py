@@ -1051,7 +1051,9 @@ def _add_distill(sub) -> None:
                        description="Train a narrower, shallower SDD Planner from the teacher: epsilon matching to the "
                                    "teacher, the ground-truth epsilon loss, feature distillation (z_style and denoiser "
                                    "blocks through learned projections), timesteps weighted toward the 15 DDIM steps, and "
-                                   "trajectory matching of the student's DDIM-15 to the teacher's 1000-step plans. Teacher "
+                                   "trajectory matching of the student's DDIM-15 to the teacher's 1000-step plans; optionally "
+                                   "on-policy rounds ([distill] on_policy_rounds: the student drives closed loop on the "
+                                   "train logs and the teacher labels the states it visits). Teacher "
                                    "targets are cached by content. Same machinery as train-teacher: resume, torchrun, "
                                    "checkpoints. Writes OUT/model and OUT/report.json (parameters, FLOPs, fidelity).")
     d.add_argument("--teacher", type=Path, required=True, help="the teacher's model directory (train-teacher's OUT/model)")

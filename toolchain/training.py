@@ -131,10 +131,12 @@ def load_optim_state(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor
 def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable[[int], torch.Tensor],
         val_fn: Callable[[], float] | None, dist_info: Dist, dev: torch.device, resume: bool = False,
         quiet: bool = False, label: str = "train", aux: nn.Module | None = None,
-        resume_keys: tuple[str, ...] = ("model_config", "train_config")) -> dict:
+        resume_keys: tuple[str, ...] = ("model_config", "train_config"),
+        before_step: Callable[[int, dict], None] | None = None) -> dict:
     """Train `model` (and `aux`) with `loss_fn`; checkpoints in OUT/checkpoints, the final EMA model
     in OUT/model. `meta` is the checkpoint's JSON (kind, configs, normalisation, ...); a resumed run
-    must agree with it on `resume_keys`."""
+    must agree with it on `resume_keys`. `before_step(step, ema)`, when given, runs before every
+    step with the EMA weights (on-policy distillation drives the EMA student there)."""
     out = Path(out)
     if dist_info.main:     # OUT/model is replaced at the end: refuse now, not after the training, if it holds other files
         refuse_foreign(out / "model", CHECKPOINT_ENTRIES, f"`sddt {'distill' if label == 'distill' else 'train-teacher'}`")
@@ -196,6 +198,8 @@ def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable
     loss_acc, n_acc, last_val = 0.0, 0, float("nan")
     with Progress(cfg.steps - start, label, unit="step", quiet=quiet or not dist_info.main) as bar:
         for step in range(start, cfg.steps):
+            if before_step is not None:
+                before_step(step, ema)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
             loss = loss_fn(step)
