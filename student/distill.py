@@ -328,13 +328,15 @@ class OnPolicy:
 
         meta = self._meta(rnd)
         mine = onpolicy.round_file(self.out, rnd, self.dist.rank)
-        if onpolicy.load_round(mine, meta) is None:
-            self._drive(rnd, ema, mine, meta)
+        own = onpolicy.load_round(mine, meta)
+        if own is None:
+            own = self._drive(rnd, ema, mine, meta)
         if self.dist.world > 1:
             import torch.distributed as tdist
 
             tdist.barrier()
-        parts = [onpolicy.load_round(onpolicy.round_file(self.out, rnd, k), meta) for k in range(self.dist.world)]
+        parts = [own if k == self.dist.rank else onpolicy.load_round(onpolicy.round_file(self.out, rnd, k), meta)
+                 for k in range(self.dist.world)]
         if any(p is None for p in parts):
             raise InputError(self.out / "on_policy", f"round {rnd} is incomplete; delete the directory and resume")
         data = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
@@ -343,7 +345,7 @@ class OnPolicy:
                             "windows": len(self._scenarios) if self._scenarios is not None else None})
         return data
 
-    def _drive(self, rnd: int, ema: dict, path: Path, meta: dict) -> None:
+    def _drive(self, rnd: int, ema: dict, path: Path, meta: dict) -> dict[str, torch.Tensor]:
         from student import onpolicy
         from toolchain.dataset.features import FeatureConfig
 
@@ -365,7 +367,9 @@ class OnPolicy:
         batches = ({k: v[s:s + 64] for k, v in states.items()} for s in range(0, n, 64))
         targets = teacher_targets(self.teacher, self.schedule, batches, t, eps, self.block_map, self.dev, n,
                                   f"on-policy round {rnd}: teacher targets", self.quiet)
-        onpolicy.save_round(path, {**states, "t": t, "eps": eps, **targets}, meta)
+        out = {**states, "t": t, "eps": eps, **targets}
+        onpolicy.save_round(path, out, meta)
+        return out
 
 
 # ---- the command ---------------------------------------------------------------------------------------
