@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from teacher.config import ModelConfig
+from teacher.config import ModelConfig, check_field_types
 from teacher.train import TrainConfig, _from, read_preset
 from toolchain.errors import InputError
 
@@ -49,6 +49,7 @@ class DistillConfig:
     on_policy_share: float = 0.5  # of each batch, from the on-policy states (all rounds so far)
 
     def __post_init__(self):
+        check_field_types(self)
         ws = (self.w_eps_teacher, self.w_eps_true, self.w_feat_encoder, self.w_feat_denoiser, self.w_traj)
         if min(ws) < 0 or max(ws) == 0:
             raise ValueError("loss weights must be >= 0 and not all 0")

@@ -8,6 +8,18 @@ from dataclasses import asdict, dataclass, fields
 ATTENTION_VARIANTS = ("uniform", "static", "learnable")  # the paper's Table IV
 
 
+def check_field_types(obj) -> None:
+    """A dataclass field holding a value of another type than its default's (a TOML value of the
+    wrong type) is a ValueError naming it: bad input, not a crash further on."""
+    for f in fields(obj):
+        v, d = getattr(obj, f.name), f.default
+        ok = (isinstance(v, bool) if isinstance(d, bool) else
+              isinstance(v, (int, float)) and not isinstance(v, bool) if isinstance(d, float) else
+              isinstance(v, int) and not isinstance(v, bool) if isinstance(d, int) else isinstance(v, type(d)))
+        if not ok:
+            raise ValueError(f"{f.name} must be {type(d).__name__}, got {v!r}")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     d_model: int = 64             # D, feature dimension (the paper: 128)
@@ -41,13 +53,7 @@ class ModelConfig:
     route_points: int = 16
 
     def __post_init__(self):
-        for f in fields(self):                 # a TOML value of the wrong type is bad input, not a crash
-            v, d = getattr(self, f.name), f.default
-            ok = (isinstance(v, bool) if isinstance(d, bool) else
-                  isinstance(v, (int, float)) and not isinstance(v, bool) if isinstance(d, float) else
-                  isinstance(v, int) and not isinstance(v, bool) if isinstance(d, int) else isinstance(v, type(d)))
-            if not ok:
-                raise ValueError(f"{f.name} must be {type(d).__name__}, got {v!r}")
+        check_field_types(self)
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by heads {self.heads}")
         if min(self.denoiser_d_model, self.denoiser_heads) < 0:
