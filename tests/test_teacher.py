@@ -77,9 +77,13 @@ def test_prepared_step_equals_per_row_forward(model, batch):
         t_rows = torch.arange(B * K) * 37 % 1000                      # different timesteps per row
         mixed_ref = model.eps(x, t_rows, model.prepare(rep, 1))
         mixed = model.eps(x, t_rows, model.prepare(cond, K))
-    torch.testing.assert_close(per_row, ref, rtol=0, atol=1e-5)
-    torch.testing.assert_close(shared, ref, rtol=0, atol=1e-5)
-    torch.testing.assert_close(mixed, mixed_ref, rtol=0, atol=1e-5)
+    # The two forms sum in different orders (batched vs per-row matmul kernels, which differ between
+    # CPUs: CI's machine gave 1.02e-5 where this one gives < 1e-5); a wrong broadcast or a row paired
+    # with another row's conditioning differs by O(0.1). 1e-4 on outputs of O(1) separates the two.
+    tol = {"rtol": 1e-4, "atol": 1e-4}
+    torch.testing.assert_close(per_row, ref, **tol)
+    torch.testing.assert_close(shared, ref, **tol)
+    torch.testing.assert_close(mixed, mixed_ref, **tol)
     assert not torch.allclose(mixed, ref)
 
 

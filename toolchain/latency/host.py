@@ -22,6 +22,7 @@ noise (measured here: one planning call p50 286 ms on 1 thread, 423-642 ms on 2)
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import platform
 import time
@@ -32,9 +33,15 @@ import torch
 from toolchain.atomic import atomic_file
 
 
-def _median_time(fn, repeats: int = 30, inner: int = 10) -> float:
+def _median_time(fn, repeats: int = 30, inner: int = 10, sample_s: float = 0.002) -> float:
+    """Median seconds per call over `repeats` samples of up to `inner` calls each: a sample needs no
+    more calls than make it last `sample_s` (a 25 ms FP16 product is timed one call per sample, not
+    ten: the timer resolves it and the median still takes 30 samples)."""
     for _ in range(3):
         fn()
+    t0 = time.perf_counter()
+    fn()
+    inner = max(1, min(inner, math.ceil(sample_s / max(time.perf_counter() - t0, 1e-9))))
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
