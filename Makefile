@@ -6,6 +6,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.sddt-installed
 TORCH  ?= torch==2.13.0
+# test processes (pytest-xdist; `auto`: one per core), each on one torch thread (tests/conftest.py)
+TEST_WORKERS ?= auto
 
 .PHONY: setup run test bench clean
 
@@ -36,7 +38,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_pipeline.py --preset smoke

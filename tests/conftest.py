@@ -3,14 +3,22 @@ so the suite synthesises once), plus helpers to craft drive logs byte by byte fo
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+import os
 
-import pytest
+# One torch thread per test process and per CLI subprocess (they inherit it), unless the caller set
+# one: the suite's tiny models gain nothing from a second thread (measured: the README's `sddt
+# evaluate` 36.5 s wall on 1 thread and on 2, 34 vs 61 s of CPU), so `make test` runs one pytest
+# process per core instead (pytest-xdist). Set before torch is imported.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from toolchain.dataset.build import BuildConfig, build
-from toolchain.synth.config import SynthConfig
-from toolchain.synth.generate import synth
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+from toolchain.dataset.build import BuildConfig, build  # noqa: E402
+from toolchain.synth.config import SynthConfig  # noqa: E402
+from toolchain.synth.generate import synth  # noqa: E402
 
 @pytest.fixture(scope="session", autouse=True)
 def _sddt_cache(tmp_path_factory):
@@ -18,6 +26,9 @@ def _sddt_cache(tmp_path_factory):
     ~/.cache/sddt: subprocess CLI calls inherit it, so an artifact's runtime is compiled once."""
     import os
 
+    import torch
+
+    torch.set_num_threads(max(1, int(os.environ["OMP_NUM_THREADS"])))   # whatever torch read at import
     os.environ["SDDT_CACHE"] = str(tmp_path_factory.mktemp("sddt-cache"))
     os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
     # the CLI tests plan eagerly (every artifact would otherwise compile its runtime, 1-2 min each):
