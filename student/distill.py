@@ -328,7 +328,8 @@ class OnPolicy:
 
         meta = self._meta(rnd)
         mine = onpolicy.round_file(self.out, rnd, self.dist.rank)
-        own = onpolicy.load_round(mine, meta)
+        header: dict = {}
+        own = onpolicy.load_round(mine, meta, header)
         if own is None:
             own = self._drive(rnd, ema, mine, meta)
         if self.dist.world > 1:
@@ -341,8 +342,8 @@ class OnPolicy:
             raise InputError(self.out / "on_policy", f"round {rnd} is incomplete; delete the directory and resume")
         data = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
         n = int(data["style"].shape[0])
-        self.record.append({"round": rnd, "step": meta["step"], "states": n,
-                            "windows": len(self._scenarios) if self._scenarios is not None else None})
+        windows = len(self._scenarios) if self._scenarios is not None else (int(header["windows"]) if "windows" in header else None)   # resumed: as recorded
+        self.record.append({"round": rnd, "step": meta["step"], "states": n, "windows": windows})
         return data
 
     def _drive(self, rnd: int, ema: dict, path: Path, meta: dict) -> dict[str, torch.Tensor]:
@@ -368,7 +369,7 @@ class OnPolicy:
         targets = teacher_targets(self.teacher, self.schedule, batches, t, eps, self.block_map, self.dev, n,
                                   f"on-policy round {rnd}: teacher targets", self.quiet)
         out = {**states, "t": t, "eps": eps, **targets}
-        onpolicy.save_round(path, out, meta)
+        onpolicy.save_round(path, out, {**meta, "windows": len(self._scenarios)})
         return out
 
 

@@ -122,8 +122,9 @@ def save_round(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> None
                         {"on_policy_format": FORMAT, **{k: str(v) for k, v in meta.items()}})   # atomic
 
 
-def load_round(path: Path, meta: dict) -> dict[str, torch.Tensor] | None:
-    """A round's tensors when the file exists and was written for the same run (`meta`), else None."""
+def load_round(path: Path, meta: dict, header_out: dict | None = None) -> dict[str, torch.Tensor] | None:
+    """A round's tensors when the file exists and was written for the same run (`meta`), else None;
+    `header_out`, when given, receives the file's metadata (what the round recorded beside `meta`)."""
     if not path.is_file():
         return None
     try:
@@ -132,4 +133,6 @@ def load_round(path: Path, meta: dict) -> dict[str, torch.Tensor] | None:
         raise InputError(path, "is not a readable on-policy round (delete OUT/on_policy to recompute it)") from None
     if header.get("on_policy_format") != FORMAT or any(header.get(k) != str(v) for k, v in meta.items()):
         return None
+    if header_out is not None:
+        header_out.update(header)
     return {k: torch.from_numpy(np.array(v, copy=True)) for k, v in arrays.items()}

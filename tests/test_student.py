@@ -331,6 +331,16 @@ def test_on_policy_rounds_label_the_states_the_student_visits_with_the_teachers_
     before = f.stat().st_mtime_ns
     s3 = distill(tdir, data, tmp_path / "a", sizes, replace(tcfg), dcfg, resume=True, quiet=True, cache_dir=tmp_path / "cache")
     assert s3["resumed_from"] == s3["steps"] and f.stat().st_mtime_ns == before
+    # resumed between the base steps and the round: the round is read back, its record as written
+    # (the windows it drove were recorded as null before they were kept in the round file)
+    ckpts = tmp_path / "b" / "checkpoints"
+    mid = ckpts / "step-0000015"
+    assert mid.is_dir() and 15 < rec["step"]
+    (ckpts / "latest.json").write_text(json.dumps({"checkpoint": mid.name, "step": 15}))
+    s4 = distill(tdir, data, tmp_path / "b", sizes, tcfg, dcfg, resume=True, quiet=True, cache_dir=tmp_path / "cache")
+    assert s4["resumed_from"] == 15 and s4["on_policy"] == s["on_policy"]
+    wb = load_tensors(tmp_path / "b" / "model", "model", read_meta(tmp_path / "b" / "model"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_on_policy_refuses_a_train_log_that_changed(teacher, tmp_path):
