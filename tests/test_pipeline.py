@@ -77,6 +77,28 @@ def test_config_files_are_checked(tmp_path):
     assert not (tmp_path / "empty").exists()
 
 
+def test_only_needs_the_stages_it_reads_and_no_others(tmp_path, monkeypatch):
+    """`--only STAGE` checks the stages STAGE reads (directly or not), not every stage listed before
+    it: the bank (`bench`) reads nothing, so `--only bench` runs on an empty run directory (it
+    refused, naming distill, which the bank never reads)."""
+    from toolchain.pipeline.run import Pipeline, ancestors
+
+    assert ancestors("bench") == set() and ancestors("data") == set()
+    assert ancestors("viz") == {"data", "teacher", "distill", "quantize", "export"}
+    assert ancestors("gate") == set(STAGES) - {"viz", "gate"}
+    ran = []
+
+    def fake_execute(self, st, key, quiet, fresh=False):
+        ran.append(st.name)
+        return {"digest": "d" * 64, "seconds": 0.0, "numbers": {}}
+
+    monkeypatch.setattr(Pipeline, "_execute", fake_execute)
+    s = Pipeline(load_pipeline_config("smoke"), tmp_path / "run").run(only="bench", quiet=True)
+    assert ran == ["bench"] and [r["stage"] for r in s["stages"]] == ["bench"]
+    with pytest.raises(InputError, match="upstream stage data is not complete"):
+        Pipeline(load_pipeline_config("smoke"), tmp_path / "run2").run(only="teacher", quiet=True)
+
+
 TEST_CONFIG = """preset = "smoke"
 [teacher.train]
 steps = 40

@@ -61,6 +61,18 @@ UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "q
             "gate": ("validate",)}
 
 
+def ancestors(stage: str) -> set[str]:
+    """Every stage whose output `stage` reads, directly or through another stage (`--only` needs
+    these complete, and only these: `--only bench` runs on a run directory with just its own inputs)."""
+    out, todo = set(), list(UPSTREAM[stage])
+    while todo:
+        s = todo.pop()
+        if s not in out:
+            out.add(s)
+            todo.extend(UPSTREAM[s])
+    return out
+
+
 class InternalStageError(Exception):
     def __init__(self, stage: str, log: Path, exc: BaseException):
         super().__init__(f"stage {stage} failed: {type(exc).__name__}: {exc} (traceback in {log})")
@@ -519,7 +531,7 @@ class Pipeline:
             if s is not None and s not in STAGES:
                 raise InputError(None, f"unknown stage {s!r} (the stages are {', '.join(STAGES)})")
         if only is not None:         # refuse before anything is written into the run directory
-            for u in STAGES[:STAGES.index(only)]:
+            for u in sorted(ancestors(only), key=STAGES.index):
                 if not (self.stages[u].dir / "stage.json").is_file():
                     raise InputError(self.root, f"--only {only}: the upstream stage {u} is not complete (run the pipeline first)")
         self.root.mkdir(parents=True, exist_ok=True)
@@ -538,7 +550,7 @@ class Pipeline:
             rec = self.complete(name, key) if key else None
             skip = only is not None and name != only
             if skip:
-                if rec is None and STAGES.index(name) < STAGES.index(only):
+                if rec is None and name in ancestors(only):       # what `only` reads, directly or not
                     raise InputError(self.root, f"--only {only}: the upstream stage {name} is not complete (run the pipeline first)")
                 if rec is not None:
                     digests[name] = rec["digest"]
