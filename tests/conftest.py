@@ -24,8 +24,6 @@ from toolchain.synth.generate import synth  # noqa: E402
 def _sddt_cache(tmp_path_factory):
     """SDDT_ENGINE=eager, and one compile cache for the suite (the compiled planners, Inductor's caches), not the user's
     ~/.cache/sddt: subprocess CLI calls inherit it, so an artifact's runtime is compiled once."""
-    import os
-
     import torch
 
     torch.set_num_threads(max(1, int(os.environ["OMP_NUM_THREADS"])))   # whatever torch read at import
