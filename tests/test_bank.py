@@ -286,10 +286,13 @@ def test_a_closed_loop_subset_spans_scenes_before_windows(bank_dir):
 
     bank = load_bank(bank_dir)
     doc = dict(bank.doc)
-    # two windows per log, in bank order: the subset takes each log's first window first
+    # the built bank has one window per scene; a foreign bank with two windows per log, in bank
+    # order: the subset takes each log's first window first
+    assert len({e["log"] for e in bank.closed_loop}) == len(bank.closed_loop) == SMOKE.closed_loop
+    assert len({bank.doc["logs"][e["log"]]["scene_index"] for e in bank.closed_loop}) == SMOKE.closed_loop
     doc["closed_loop"] = [dict(e, id=f"{e['id']}#{k}") for e in bank.doc["closed_loop"] for k in range(2)]
     bank.doc = doc
-    sub = closed_loop_entries(bank, len(bank.doc["logs"]))
+    sub = closed_loop_entries(bank, SMOKE.closed_loop)
     assert len({e["log"] for e in sub}) == len(sub) and sub == sorted(sub, key=bank.doc["closed_loop"].index)
     assert closed_loop_entries(bank, None) == bank.doc["closed_loop"]
 

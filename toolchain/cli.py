@@ -81,7 +81,8 @@ def cmd_data_bench(args) -> int:
     from toolchain.evaluation.bank import BANK_PRESETS, build_bank
 
     cfg = BANK_PRESETS[args.preset]
-    over = {k: v for k, v in (("seed", args.seed), ("logs", args.logs), ("closed_loop", args.closed_loop)) if v is not None}
+    over = {k: v for k, v in (("seed", args.seed), ("scenes", args.scenes), ("instants", args.instants),
+                              ("closed_loop", args.closed_loop)) if v is not None}
     try:
         cfg = replace(cfg, **over)
     except ValueError as e:
@@ -89,8 +90,8 @@ def cmd_data_bench(args) -> int:
     forbidden = (20261214,) + tuple(args.exclude_seed or ())
     doc = build_bank(cfg, args.out, workers=args.workers, quiet=args.quiet, force=args.force, forbidden_seeds=forbidden)
     sm = doc["summary"]
-    lines = [f"wrote bank {doc['digest']} to {args.out}: {sm['logs']} logs, {sm['one_shot']} one-shot scenes, "
-             f"{sm['closed_loop']} closed-loop scenarios (seed {cfg.seed})",
+    lines = [f"wrote bank {doc['digest']} to {args.out}: {cfg.scenes} scenes ({sm['logs']} logs), {sm['one_shot']} one-shot rows, "
+             f"{sm['closed_loop']} closed-loop windows (seed {cfg.seed})",
              "  one-shot by kind:    " + ", ".join(f"{k} {v}" for k, v in sm["one_shot_by_kind"].items()),
              "  closed loop by kind: " + ", ".join(f"{k} {v}" for k, v in sm["closed_loop_by_kind"].items()),
              "  by style (one-shot): " + ", ".join(f"{k} {v}" for k, v in sm["one_shot_by_style"].items())]
@@ -725,11 +726,12 @@ def build_parser() -> argparse.ArgumentParser:
                                      "beside OUT/logs/. `sddt evaluate --bank OUT` and validate read it.")
     bb.add_argument("--out", type=Path, required=True, help="the bank directory")
     bb.add_argument("--preset", choices=("smoke", "default", "paper"), default="default",
-                    help="size: smoke (6 logs), default (252 logs: 2,016 one-shot scenes, 300 closed-loop scenarios), "
-                         "paper (1,002 logs: 8,016 and 1,200)")
+                    help="size: smoke (6 scenes), default (1,500 independent scenes: 4,500 one-shot rows, 300 closed-loop "
+                         "windows, each in a scene of its own), paper (6,000 scenes: 18,000 rows, 1,200 windows)")
     bb.add_argument("--seed", type=int, default=None, help="the bank's seed (default 20261299; a training data seed is refused)")
-    bb.add_argument("--logs", type=_positive(int), default=None, help="logs to simulate (a multiple of 3; default: the preset's)")
-    bb.add_argument("--closed-loop", type=int, default=None, help="closed-loop scenarios to list (default: the preset's)")
+    bb.add_argument("--scenes", type=_positive(int), default=None, help="independent scenes, each driven in the three styles (default: the preset's)")
+    bb.add_argument("--instants", type=_positive(int), default=None, help="one-shot planning instants per log (default: the preset's)")
+    bb.add_argument("--closed-loop", type=int, default=None, help="closed-loop windows, one per scene (default: the preset's)")
     bb.add_argument("--exclude-seed", type=int, action="append", default=None,
                     help="another training data seed the bank must not use (repeatable; 20261214, the default data's, always is)")
     bb.add_argument("--workers", type=_positive(int), default=None, help="processes (default: one per CPU)")

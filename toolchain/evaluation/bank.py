@@ -1,14 +1,20 @@
 """The benchmark bank: held-out scenes for evaluation, content-addressed.
 
 Drive logs simulated from the bank's own seed (never the training data's: `sddt data bench` refuses
-a seed a dataset was built from, and validate refuses a bank that shares a log with the dataset),
-three style variants per scene (`SynthConfig.paired_styles`: the same map and traffic at t = 0 under
-each style, so every style is measured on the same scenes). `bank.json` lists:
+a seed a dataset was built from, and validate refuses a bank that shares a log with the dataset).
+The unit of independence is the scene (a map and a traffic draw): the bank is made of many short,
+independent scenes rather than a few long logs, because rows of one scene are one cluster of the
+paired bootstrap and add little beside each other. Every scene is driven in the three styles
+(`SynthConfig.paired_styles`: the same map and traffic at t = 0 under each style, so every style is
+measured on the same scenes), each log only as long as its tier needs. `bank.json` lists:
 
-- `one_shot`: planning instants, every `one_shot_stride` frames from `first_frame` while the plan's
-  horizon stays inside the log (8 per 30-s log with the defaults): the one-shot tier plans once there;
-- `closed_loop`: `closed_loop_per_log` windows of `closed_loop_seconds` per log (the first from
-  `first_frame`, the last ending at the log's end), for the first logs until `closed_loop` are listed.
+- `one_shot`: `instants` planning instants per log, every `one_shot_stride` frames from
+  `first_frame` (2 s of logged history), each followed by the plan's `horizon` (5 s; the one-shot
+  tier tracks the first 4 s of it): a one-shot log is `first_frame + (instants - 1) stride + horizon
+  + 1` frames (7.1 s with the defaults);
+- `closed_loop`: one window of `closed_loop_seconds` from `first_frame` in each of the first
+  `closed_loop` scenes, in one style per scene (the styles in turn), so every window is a scene of
+  its own; that log alone is extended to the window's length.
 
 Each entry carries its log's style and a kind with its tags. Tags are read from the log's content
 (not the generator's notes, so a foreign log is labelled the same way), over the frames the entry
@@ -48,41 +54,55 @@ from toolchain.errors import InputError
 
 BANK_FILE = "bank.json"
 BANK_KIND = "sdd-bench-bank"
-BANK_VERSION = 1
+BANK_VERSION = 2
 KINDS = ("pedestrian_crossing", "cyclist", "parked_car", "queue", "slow_leader", "intersection", "merge", "curve", "free_road")
 LABEL_EVERY = 5          # frames between the labeller's looks at a window
+ONE_SHOT_LABEL_FRAMES = 41   # the frames a one-shot entry's tags are read over (the tracked 4 s)
 
 
 @dataclass(frozen=True)
 class BankConfig:
     seed: int = 20261299              # the bank's own seed (the default data's is 20261214)
-    logs: int = 252                   # a multiple of 3 (one per style per scene)
-    log_seconds: float = 30.0
+    scenes: int = 1500                # independent scenes, each driven in the three styles
+    instants: int = 1                 # one-shot planning instants per log
     first_frame: int = 20             # the first planning instant (2 s of logged history, the model's)
     one_shot_stride: int = 30         # frames between one-shot instants of a log
     horizon: int = 50                 # frames after a one-shot instant the log must hold (the 5-s plan)
+    closed_loop: int = 300            # closed-loop windows, one each in the first `closed_loop` scenes
     closed_loop_seconds: float = 15.0
-    closed_loop_per_log: int = 2
-    closed_loop: int = 300            # closed-loop scenarios listed (the first logs' windows)
 
     def __post_init__(self):
         if not 0 <= self.seed < 2**63:
             raise ValueError(f"the bank seed must be a non-negative integer, got {self.seed}")
-        if self.logs < 3 or self.logs % 3:
-            raise ValueError(f"bank logs must be a positive multiple of 3 (one per style per scene), got {self.logs}")
+        if self.scenes < 1 or self.instants < 1:
+            raise ValueError(f"a bank needs at least one scene and one instant per log (scenes {self.scenes}, instants {self.instants})")
         if self.first_frame < 1 or self.one_shot_stride < 1 or self.horizon < 1 or self.closed_loop < 0:
             raise ValueError("first_frame, one_shot_stride and horizon must be positive, closed_loop >= 0")
-        frames = int(round(self.log_seconds * 10))
-        if self.first_frame + self.horizon >= frames:
-            raise ValueError(f"a {self.log_seconds:g}-s log leaves no one-shot instant after frame {self.first_frame} "
-                             f"with a {self.horizon}-frame horizon")
-        if self.closed_loop and self.first_frame + int(round(self.closed_loop_seconds * 10)) >= frames:
-            raise ValueError(f"a {self.closed_loop_seconds:g}-s closed-loop window does not fit a {self.log_seconds:g}-s log")
+        if self.closed_loop > self.scenes:
+            raise ValueError(f"closed_loop ({self.closed_loop}) windows need as many scenes (scenes = {self.scenes}): one window per scene")
+        if self.closed_loop and self.closed_loop_seconds < 1.0:
+            raise ValueError(f"a closed-loop window must last at least 1 s, got {self.closed_loop_seconds:g}")
 
     @property
     def one_shot_per_log(self) -> int:
-        F = int(round(self.log_seconds * 10))
-        return len(range(self.first_frame, F - self.horizon, self.one_shot_stride))
+        return self.instants
+
+    @property
+    def logs(self) -> int:
+        return 3 * self.scenes
+
+    @property
+    def one_shot_frames(self) -> int:
+        """Frames of a one-shot log: its instants, each with the plan's horizon after it."""
+        return self.first_frame + (self.instants - 1) * self.one_shot_stride + self.horizon + 1
+
+    @property
+    def closed_loop_steps(self) -> int:
+        return int(round(self.closed_loop_seconds * 10))
+
+    @property
+    def closed_loop_frames(self) -> int:
+        return max(self.one_shot_frames, self.first_frame + self.closed_loop_steps + 1)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,11 +110,12 @@ class BankConfig:
 
 BANK_PRESETS = {
     # a few scenes for the tests and the smoke pipeline
-    "smoke": BankConfig(logs=6, log_seconds=20.0, one_shot_stride=40, closed_loop_seconds=6.0, closed_loop_per_log=1, closed_loop=6),
-    # >= 2,000 one-shot scenes (252 logs x 8) and 300 closed-loop scenarios (the first 150 logs x 2)
+    "smoke": BankConfig(scenes=6, instants=2, closed_loop=6, closed_loop_seconds=6.0),
+    # 1,500 independent scenes: 4,500 one-shot rows (one instant per log, three styles per scene) and
+    # 300 closed-loop windows, each in a scene of its own
     "default": BankConfig(),
-    # the paper-scale bank: 1,002 logs, 8,016 one-shot scenes, 1,200 closed-loop scenarios
-    "paper": BankConfig(logs=1002, closed_loop=1200),
+    # the paper-scale bank, four times the default: 6,000 scenes, 18,000 one-shot rows, 1,200 windows
+    "paper": BankConfig(scenes=6000, closed_loop=1200),
 }
 
 
@@ -210,30 +231,59 @@ def window_tags(log, frames: np.ndarray) -> list[str]:
 
 
 # ---- building ----------------------------------------------------------------------------------
-def _entries(cfg: BankConfig, logs: list[dict], read) -> tuple[list[dict], list[dict]]:
+def bank_specs(cfg: BankConfig) -> list:
+    """The bank's logs: three per scene (one per style, index 3 k + j), one-shot length, but for
+    the style that drives scene k's closed-loop window (STYLES[k % 3], k < closed_loop), extended to
+    the window's length. Scene kinds are drawn as the synthetic data draws them."""
+    from toolchain.logformat.topics import STYLES
+    from toolchain.synth.config import SCENE_KINDS, LogSpec, SynthConfig
+
+    rng = np.random.default_rng([cfg.seed, 7])
+    w = np.asarray(SynthConfig().scene_weights, dtype=np.float64)
+    w = w / w.sum()
+    specs = []
+    for k in range(cfg.scenes):
+        kind = SCENE_KINDS[int(rng.choice(len(SCENE_KINDS), p=w))]
+        for j, style in enumerate(STYLES):
+            long = k < cfg.closed_loop and j == k % 3
+            frames = cfg.closed_loop_frames if long else cfg.one_shot_frames
+            specs.append(LogSpec(3 * k + j, k, kind, style, seconds=frames / 10.0))
+    return specs
+
+
+def label_log(cfg: BankConfig, path: str, spec) -> dict:
+    """The bank entries of one just-written log (run in the synth worker that wrote it): its
+    one-shot instants and, for a scene's closed-loop log, its window, each with its tags."""
+    from toolchain.logformat.reader import read_log
+
+    log = read_log(Path(path), schema_checked=True)       # written by this process a moment ago
+    F = log.num_frames
+    style = lambda f: log.style_at(int(log.t_ns[f + 1])) or "normal"   # noqa: E731
     one_shot, closed = [], []
-    steps = int(round(cfg.closed_loop_seconds * 10))
-    for li, rec in enumerate(logs):
-        log = read(li)
-        F = log.num_frames
-        for f in range(cfg.first_frame, F - cfg.horizon, cfg.one_shot_stride):
-            if log.frame_gap_before[f:f + cfg.horizon + 1].any():
-                continue
-            tags = window_tags(log, np.arange(f, f + 41))
-            one_shot.append({"id": f"{Path(rec['file']).stem}@{f}", "log": li, "frame": f,
-                             "style": log.style_at(int(log.t_ns[f + 1])) or "normal", "kind": tags[0], "tags": tags})
-        if len(closed) < cfg.closed_loop:
-            starts = [cfg.first_frame]
-            last = F - 1 - steps
-            if cfg.closed_loop_per_log > 1 and last > cfg.first_frame:
-                starts = sorted(set(np.linspace(cfg.first_frame, last, cfg.closed_loop_per_log).round().astype(int).tolist()))
-            for s in starts:
-                if len(closed) >= cfg.closed_loop or s + steps >= F or log.frame_gap_before[s:s + steps + 1].any():
-                    continue
-                tags = window_tags(log, np.arange(s, s + steps + 1))
-                closed.append({"id": f"{Path(rec['file']).stem}@{s}", "log": li, "start": s, "steps": steps,
-                               "style": log.style_at(int(log.t_ns[s + 1])) or "normal", "kind": tags[0], "tags": tags})
-    return one_shot, closed
+    for j in range(cfg.instants):
+        f = cfg.first_frame + j * cfg.one_shot_stride
+        if f + cfg.horizon >= F or log.frame_gap_before[f:f + cfg.horizon + 1].any():
+            continue
+        tags = window_tags(log, np.arange(f, f + ONE_SHOT_LABEL_FRAMES))
+        one_shot.append({"frame": f, "style": style(f), "kind": tags[0], "tags": tags})
+    steps, s0 = cfg.closed_loop_steps, cfg.first_frame
+    if spec.scene_index < cfg.closed_loop and spec.index % 3 == spec.scene_index % 3:     # this scene's window log
+        if s0 + steps < F and not log.frame_gap_before[s0:s0 + steps + 1].any():
+            tags = window_tags(log, np.arange(s0, s0 + steps + 1))
+            closed.append({"start": s0, "steps": steps, "style": style(s0), "kind": tags[0], "tags": tags})
+    return {"one_shot": one_shot, "closed_loop": closed}
+
+
+def _entries(cfg: BankConfig, logs: list[dict], labels: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The bank's entries in log order (closed-loop windows in scene order), from each log's labels."""
+    one_shot, closed = [], []
+    for li, (rec, lab) in enumerate(zip(logs, labels)):
+        stem = Path(rec["file"]).stem
+        for e in lab["one_shot"]:
+            one_shot.append({"id": f"{stem}@{e['frame']}", "log": li, **e})
+        for e in lab["closed_loop"]:
+            closed.append({"id": f"{stem}@{e['start']}", "log": li, **e})
+    return one_shot, closed[:cfg.closed_loop]
 
 
 def digest_of(doc: dict) -> str:
@@ -245,9 +295,10 @@ def digest_of(doc: dict) -> str:
 
 def build_bank(cfg: BankConfig, out: str | Path, workers: int | None = None, quiet: bool = False, force: bool = False,
                forbidden_seeds: tuple[int, ...] = ()) -> dict:
-    """Simulate the bank's logs into OUT/logs and write OUT/bank.json; returns the bank document."""
-    from toolchain.logformat.reader import read_log
-    from toolchain.progress import Progress
+    """Simulate the bank's logs into OUT/logs (a scene's three styles in one simulation, labelled by
+    the worker that wrote them) and write OUT/bank.json; returns the bank document."""
+    from functools import partial
+
     from toolchain.synth.config import SynthConfig
     from toolchain.synth.generate import synth
 
@@ -255,28 +306,16 @@ def build_bank(cfg: BankConfig, out: str | Path, workers: int | None = None, qui
         raise InputError(None, f"bank seed {cfg.seed} is the seed training data was generated from: a bank must be held out "
                                "(choose another --seed)")
     out = Path(out)
-    scfg = SynthConfig(seed=cfg.seed, minutes=cfg.logs * cfg.log_seconds / 60.0, log_seconds=cfg.log_seconds,
+    specs = bank_specs(cfg)
+    longest = max(s.seconds for s in specs)
+    scfg = SynthConfig(seed=cfg.seed, minutes=sum(s.seconds for s in specs) / 60.0, log_seconds=max(10.0, longest),
                        paired_styles=True, foxglove_topics=False)
-    m = synth(scfg, out / "logs", workers=workers, quiet=quiet, force=force)
+    m = synth(scfg, out / "logs", workers=workers, quiet=quiet, force=force, specs=specs, label=partial(label_log, cfg))
+    order = {sp.name: sp.index for sp in specs}
+    recs = sorted(m["logs"], key=lambda r: order[r["file"]])
     logs = [{"file": r["file"], "sha256": r["sha256"], "scene": r["kind"], "style": r["style"], "scene_index": r["scene_index"]}
-            for r in m["logs"]]
-    cache: dict = {}
-
-    def read(i):
-        if i not in cache:
-            cache.clear()
-            cache[i] = read_log(out / "logs" / logs[i]["file"])
-        return cache[i]
-
-    with Progress(len(logs), "bank labels", unit="log", quiet=quiet) as bar:
-        def read_and_tick(i):
-            lg = read(i)
-            if i not in seen:
-                seen.add(i)
-                bar.update(1)
-            return lg
-        seen: set = set()
-        one_shot, closed = _entries(cfg, logs, read_and_tick)
+            for r in recs]
+    one_shot, closed = _entries(cfg, logs, [r["labels"] for r in recs])
     doc = {"kind": BANK_KIND, "format_version": BANK_VERSION, "config": cfg.to_dict(), "logs_dir": "logs", "logs": logs,
            "one_shot": one_shot, "closed_loop": closed}
     doc["digest"] = digest_of(doc)

@@ -98,9 +98,9 @@ class VizStage:
 class BenchStage:
     """`sddt data bench`: the held-out benchmark bank validate's fidelity tiers run on (its own seed;
     the data stage's seed is refused)."""
-    preset: str = "default"           # the bank preset: smoke, default (2,016 one-shot / 300 closed-loop), paper
+    preset: str = "default"           # the bank preset: smoke, default (1,500 scenes: 4,500 one-shot rows / 300 windows), paper
     seed: int = 20261299
-    logs: int = 0                     # 0: the preset's
+    scenes: int = 0                   # 0: the preset's
     closed_loop: int = -1             # closed-loop windows listed; -1: the preset's
     workers: int = 2
 

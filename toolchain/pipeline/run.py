@@ -55,7 +55,7 @@ from toolchain.gitrev import git_commit
 from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
 
 # bump a stage's version when its code changes what it writes: old cache entries then rerun
-STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "bench": 1, "validate": 3, "gate": 1}
+STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "bench": 2, "validate": 3, "gate": 1}
 UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "quantize": ("data", "distill"),
             "export": ("quantize",), "viz": ("data", "teacher", "distill", "export"), "bench": (), "validate": ("data", "teacher", "distill", "export", "bench"),
             "gate": ("validate",)}
@@ -349,7 +349,7 @@ class BenchStage(Stage):
         c = self.cfg
         if c.preset not in BANK_PRESETS:
             raise InputError(self.run.where, f"[bench] unknown preset {c.preset!r} (choose from {', '.join(BANK_PRESETS)})")
-        over = {"seed": c.seed, **({"logs": c.logs} if c.logs else {}), **({"closed_loop": c.closed_loop} if c.closed_loop >= 0 else {})}
+        over = {"seed": c.seed, **({"scenes": c.scenes} if c.scenes else {}), **({"closed_loop": c.closed_loop} if c.closed_loop >= 0 else {})}
         try:
             cfg = replace(BANK_PRESETS[c.preset], **over)
         except (TypeError, ValueError) as e:

@@ -112,6 +112,7 @@ class LogSpec:
     kind: str
     style: str
     name: str = field(default="")
+    seconds: float | None = None   # this log's length (None: the config's log_seconds)
 
     def __post_init__(self):
         if not self.name:
