@@ -246,16 +246,18 @@ def test_idm_chains_route_lanes_across_a_gap():
 
 
 def test_validate_caches_the_teachers_results_and_a_self_comparison_passes(bank_dir, smoke_run, tmp_path, monkeypatch):
-    """The teacher's tier results are cached by (its files, the bank, the settings, ...): a second
-    validate of a deployable against the same teacher reads them (and gets the same numbers); the
-    teacher compared with itself has every delta exactly 0, so the PDMS gates pass, not inconclusive."""
+    """Both planners' tier rows are cached by (their digests, the bank, the settings, ...), as the
+    prefix a run reached: a run cut short (a smaller budget, or a killed one) is continued by the
+    next, which plans only the rest and gets the rows a fresh full run gets; the teacher compared
+    with itself has every delta exactly 0, so the PDMS gates pass, not inconclusive."""
     from teacher.train import load_model
     from toolchain.diffusion.samplers import SamplerSpec
     from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.evaluation.stats import resolve
     from toolchain.evaluation.tiers import Shard
+    from toolchain.gate import load_gates
     from toolchain.planning.planner import Planner, PlannerConfig
-    from toolchain.validate import _tiers
+    from toolchain.validate import _tiers, tier_budgets
 
     monkeypatch.setenv("SDDT_CACHE", str(tmp_path / "cache"))
     out_dir, _, _ = smoke_run
@@ -264,21 +266,37 @@ def test_validate_caches_the_teachers_results_and_a_self_comparison_passes(bank_
     pcfg = PlannerConfig(sampler=SamplerSpec("ddim", 3), num_candidates=4)
     bank = load_bank(bank_dir)
     manifest = {"features": meta["features"]}
+    gates = load_gates("smoke")
 
-    def once():
-        figs: list = []
-        return _tiers(bank, teacher, out_dir / "model", Planner(teacher, schedule, pcfg), None, schedule, pcfg, manifest,
-                      ("one_shot",), None, 8, 0, Shard(), True, tmp_path / "out", figs)
+    def once(max_scenes=None, gates=gates):
+        budgets = tier_budgets(bank, ("one_shot",), None, max_scenes, 8, gates)
+        return _tiers(bank, teacher, out_dir / "model", Planner(teacher, schedule, pcfg), "self", None, schedule, pcfg, manifest,
+                      ("one_shot",), budgets, 8, None, 0, Shard(), True, tmp_path / "out", [])
 
-    a = once()
-    b = once()
-    assert not a["one_shot"]["teacher_cache"]["hit"] and b["one_shot"]["teacher_cache"]["hit"]
+    # sequential: every delta is exactly 0, so both gates are resolved at the first look (8 of 16 entries)
+    part = once(max_scenes=16)
+    assert part["one_shot"]["budget"]["evaluated"] == 8
+    seq = part["one_shot"]["sequential"]
+    assert seq["stopped"]["reason"] == "every gate resolved" and seq["stopped"]["look"] == 1
+    d = part["one_shot"]["deltas"]["deployable"]["pdms"]
+    assert d["mean"] == d["ci_low"] == d["ci_high"] == 0.0 and d["interval"] == "repeated"
+    assert resolve(d, min=-0.5)["verdict"] == "pass"
+    # no sequential design: the whole tier, the first 8 rows of each planner read from the cache
+    to_budget = dict(gates, sequential=None)
+    full = once(gates=to_budget)
+    assert full["one_shot"]["budget"]["evaluated"] == len(bank.one_shot) and "sequential" not in full["one_shot"]
+    assert full["one_shot"]["cache"]["teacher"]["rows_cached_before"] == 8
+    assert full["one_shot"]["cache"]["deployable"]["rows_cached_before"] == 8
+    again = once(gates=to_budget)
+    assert again["one_shot"]["cache"]["teacher"]["rows_cached_before"] == len(bank.one_shot)
     assert list((tmp_path / "cache" / "eval").iterdir())
-    for tier in ("one_shot",):               # the closed loop's cache is the same code path
-        assert a[tier]["planners"]["teacher"] == b[tier]["planners"]["teacher"]
-        d = b[tier]["deltas"]["deployable"]["pdms"]
-        assert d["mean"] == d["ci_low"] == d["ci_high"] == 0.0
-        assert resolve(d, min=-0.5)["verdict"] == "pass"
+    monkeypatch.setenv("SDDT_CACHE", str(tmp_path / "fresh"))
+    fresh = once(gates=to_budget)
+    assert fresh["one_shot"]["cache"]["teacher"]["rows_cached_before"] == 0
+    assert full["one_shot"]["planners"]["teacher"] == fresh["one_shot"]["planners"]["teacher"] == again["one_shot"]["planners"]["teacher"]
+    d = again["one_shot"]["deltas"]["deployable"]["pdms"]
+    assert d["mean"] == d["ci_low"] == d["ci_high"] == 0.0
+    assert resolve(d, min=-0.5)["verdict"] == "pass"
 
 
 def test_a_closed_loop_subset_spans_scenes_before_windows(bank_dir):

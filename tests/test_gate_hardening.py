@@ -373,6 +373,28 @@ def test_validate_checks_its_inputs_before_the_work(tmp_path, capsys, dataset_di
     assert f.read_text() == "keep me\n" and not (tmp_path / "v").exists()
 
 
+def test_validate_refuses_a_bank_budget_or_gates_profile_it_cannot_use_before_the_work(tmp_path, capsys, dataset_dir):
+    """The sequential gates need scenes: a bank with fewer than the gates profile's minimum, a
+    one-shot budget below one chunk and a gates profile that does not exist are one line, exit 2,
+    before any model is read (the artifact and teacher are never reached)."""
+    from dataclasses import replace
+
+    from toolchain.evaluation.bank import BANK_PRESETS, build_bank
+
+    bank = tmp_path / "bank"
+    build_bank(replace(BANK_PRESETS["smoke"], seed=97, scenes=3, closed_loop=0), bank, workers=1, quiet=True)
+    nowhere = tmp_path / "nowhere"
+    common = ["validate", "--artifact", nowhere, "--teacher", nowhere, "--data", dataset_dir, "--bank", bank, "--no-closed-loop",
+              "--out", tmp_path / "v"]
+    code, _, err = run(capsys, *common)
+    assert_one_line(code, err, 2, bank, "fewer than the 20 a sequential gate needs")
+    code, _, err = run(capsys, *common, "--gates", "smoke", "--max-scenes", "4")
+    assert_one_line(code, err, 2, "--max-scenes 4", "below one chunk")
+    code, _, err = run(capsys, *common, "--gates", "nosuch")
+    assert_one_line(code, err, 2, "nosuch", "neither a gates profile")
+    assert not (tmp_path / "v").exists()
+
+
 def test_evaluate_out_on_an_existing_file_is_refused_before_the_evaluation(tmp_path, capsys, dataset_dir, monkeypatch):
     import toolchain.evaluation.evaluate as ev
 

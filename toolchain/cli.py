@@ -298,7 +298,7 @@ def cmd_validate(args) -> int:
     tiers = tuple(t for t, off in (("one_shot", args.no_one_shot), ("closed_loop", args.no_closed_loop)) if not off)
     r = validate(args.artifact, args.teacher, args.data, args.profile, args.out, student_path=args.student, scenes=args.scenes,
                  runs=args.runs, bank=args.bank, tiers=tiers, closed_loop_scenarios=args.scenarios, chunk=args.chunk,
-                 quiet=args.quiet, seed=args.seed, host_profile=args.host_profile)
+                 quiet=args.quiet, seed=args.seed, host_profile=args.host_profile, gates=args.gates, max_scenes=args.max_scenes)
     if r is None:                  # a torchrun rank other than 0: its shard is in rank 0's report
         return EXIT_OK
     t = r["latency"]["target"]
@@ -311,13 +311,13 @@ def cmd_validate(args) -> int:
 
 def cmd_gate(args) -> int:
     from toolchain.errors import EXIT_GATE_FAILED
-    from toolchain.gate import DEFAULT_GATES, check_outputs, read_report, run_gates
+    from toolchain.gate import check_outputs, gates_path, read_report, run_gates
 
     if args.write_baseline is not None:
         from toolchain.atomic import write_json
 
         dest = args.write_baseline
-        check_outputs([dest], {"report": args.report, "baseline": args.baseline, "gates file": args.gates or DEFAULT_GATES})
+        check_outputs([dest], {"report": args.report, "baseline": args.baseline, "gates file": gates_path(args.gates)})
         if dest.exists() and not dest.is_file():
             raise InputError(dest, "exists and is not a regular file (--write-baseline names the baseline file to write)")
         rep = read_report(args.report)
@@ -932,6 +932,12 @@ def _add_validate(sub) -> None:
     v.add_argument("--no-one-shot", action="store_true", help="skip the one-shot tier (its gates then fail closed)")
     v.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop tier (its gates then fail closed)")
     v.add_argument("--scenarios", type=_positive(int), default=None, help="the first N of the bank's closed-loop windows (default all)")
+    v.add_argument("--max-scenes", type=_positive(int), default=None,
+                   help="the one-shot tier's budget: its first N entries in bank order (default all)")
+    v.add_argument("--gates", default=None, metavar="PROFILE|FILE",
+                   help="the gates profile (default, release) or TOML file whose fidelity gates the tiers stop on: each tier is "
+                        "looked at after blocks of chunks and stops once its gates are resolved (group-sequential, [sequential] "
+                        "in the file); default: the default profile")
     v.add_argument("--chunk", type=_positive(int), default=32, help="scenes per planner batch and per unit of sharded work (default 32)")
     v.add_argument("--seed", type=int, default=0)
     common(v)
@@ -963,7 +969,8 @@ def _add_validate(sub) -> None:
     g.add_argument("--report", type=Path, required=True, help="report.json from sddt validate")
     g.add_argument("--out", type=Path, default=None, help="output directory for gates.json, gates.md, junit.xml")
     g.add_argument("--baseline", type=Path, default=None, help="a stored baseline report: no metric worse than its tolerance")
-    g.add_argument("--gates", type=Path, default=None, help="a gates TOML file (default toolchain/gates/default.toml)")
+    g.add_argument("--gates", default=None, metavar="PROFILE|FILE",
+                   help="a gates profile (default, release: toolchain/gates/) or a gates TOML file (default: the default profile)")
     g.add_argument("--write-baseline", type=Path, default=None, metavar="FILE", help="write REPORT as a new baseline FILE and exit")
     common(g)
     g.set_defaults(func=cmd_gate)

@@ -39,7 +39,24 @@ from toolchain.atomic import atomic_file, out_dir_or_absent, write_json
 from toolchain.errors import InputError
 from toolchain.strict_json import load_file as _load_json
 
-DEFAULT_GATES = Path(__file__).resolve().parent / "gates" / "default.toml"
+GATES_DIR = Path(__file__).resolve().parent / "gates"
+DEFAULT_GATES = GATES_DIR / "default.toml"
+# the shipped gates profiles: `default` (what a run on this 2-core CPU can resolve), `release` (the
+# release bounds for runs on many processes or a GPU) and `smoke` (the smoke bank's few scenes);
+# --gates takes a name or a TOML file
+GATE_PROFILES = ("default", "release", "smoke")
+
+
+def gates_path(spec: str | Path | None) -> Path:
+    """A gates profile name (GATE_PROFILES) or a gates TOML file -> its path (None: the default)."""
+    if spec is None or str(spec) == "":
+        return DEFAULT_GATES
+    if str(spec) in GATE_PROFILES:
+        return GATES_DIR / f"{spec}.toml"
+    p = Path(spec)
+    if not p.is_file():
+        raise InputError(p, f"is neither a gates profile ({', '.join(GATE_PROFILES)}) nor a gates TOML file")
+    return p
 
 
 GATE_KEYS = {"name", "metric", "max", "min", "equals", "range"}
@@ -69,14 +86,18 @@ def _entries(path: Path, doc: dict, table: str) -> list[dict]:
 
 
 def load_gates(path: str | Path | None = None) -> dict:
-    path = Path(path) if path is not None else DEFAULT_GATES
+    """The gates file (a profile name or a path; see gates_path): its [[gate]] and [[regression]]
+    entries checked, and its [sequential] design (how the tiers' gates look and stop; None when the
+    file has no such table: the tiers then run to their budget)."""
+    path = gates_path(path)
     try:
         doc = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise InputError(path, f"cannot read the gates file ({e})") from None
-    extra = set(doc) - {"gate", "regression"}
+    extra = set(doc) - {"gate", "regression", "sequential"}
     if extra:
-        raise InputError(path, f"unknown tables {sorted(extra)} (expected [[gate]] and [[regression]])")
+        raise InputError(path, f"unknown tables {sorted(extra)} (expected [[gate]], [[regression]] and [sequential])")
+    design = _sequential(path, doc.get("sequential"))
     gates, regressions = _entries(path, doc, "gate"), _entries(path, doc, "regression")
     if not gates and not regressions:
         raise InputError(path, "defines no [[gate]] and no [[regression]]: nothing to check (an empty gates file would pass anything)")
@@ -108,7 +129,31 @@ def load_gates(path: str | Path | None = None) -> dict:
             if k in r and not (_is_num(r[k]) and math.isfinite(r[k]) and r[k] >= 0):
                 raise InputError(path, f"{what}: {k} must be a finite number >= 0, not {r[k]!r}")
         _check_range(path, what, r.get("range"))
-    return {"gate": gates, "regression": regressions, "path": str(path)}
+    return {"gate": gates, "regression": regressions, "path": str(path), "sequential": design,
+            "profile": path.stem if path.parent == GATES_DIR else str(path)}
+
+
+def _sequential(path: Path, table):
+    from dataclasses import fields
+
+    from toolchain.evaluation.sequential import SequentialDesign
+
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        raise InputError(path, "[sequential] must be a table")
+    known = {f.name for f in fields(SequentialDesign)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise InputError(path, f"[sequential] has unknown keys {unknown} (known: {sorted(known)})")
+    for k, v in table.items():
+        want = float if k == "alpha" else str if k == "spending" else int
+        if isinstance(v, bool) or not isinstance(v, (int, float) if want is float else want):
+            raise InputError(path, f"[sequential] {k} must be {want.__name__}, got {v!r}")
+    try:
+        return SequentialDesign(**table)
+    except ValueError as e:
+        raise InputError(path, f"[sequential] {e}") from None
 
 
 # ---- physical ranges -----------------------------------------------------------------------------
@@ -259,14 +304,17 @@ def junit_xml(results: list[dict], suite: str = "sddt.gates") -> str:
     return "\n".join(lines)
 
 
-def markdown(results: list[dict]) -> str:
+def markdown(results: list[dict], profile: str | None = None) -> str:
     failed = [r["name"] for r in results if not r["passed"]]
     head = f"# Gates: {'PASS' if not failed else 'FAIL'} ({len(results) - len(failed)} of {len(results)} passed)"
-    lines = [head, "", "| gate | value | bound | threshold | margin | result |", "|---|---:|---|---:|---:|---|"]
+    lines = [head, ""] + ([f"Gates profile: `{profile}`.", ""] if profile else [])
+    lines += ["| gate | value | 95 % interval | n | bound | threshold | margin | result |", "|---|---:|---|---:|---|---:|---:|---|"]
     for r in results:
         val = "missing" if r["value"] is None else (f"{r['value']:.4g}" if isinstance(r["value"], float) else str(r["value"]))
-        lines.append(f"| {r['name']} | {val} | {r['bound']} | {r['threshold']} | {'' if r['margin'] is None else r['margin']} | "
-                     f"{'pass' if r['passed'] else 'FAIL: ' + r['reason']} |")
+        iv = r.get("interval")
+        iv = "" if not iv else f"[{iv[0]:.4g}, {iv[1]:.4g}]"
+        lines.append(f"| {r['name']} | {val} | {iv} | {r.get('n') or ''} | {r['bound']} | {r['threshold']} | "
+                     f"{'' if r['margin'] is None else r['margin']} | {'pass' if r['passed'] else 'FAIL: ' + r['reason']} |")
     return "\n".join(lines)
 
 
@@ -306,19 +354,19 @@ def write_gate_outputs(out: str | Path, results: list[dict], meta: dict) -> dict
                gates=results)
     write_json(out / "gates.json", obj)
     with atomic_file(out / "gates.md", "w") as f:
-        f.write(markdown(results) + "\n")
+        f.write(markdown(results, meta.get("profile")) + "\n")
     with atomic_file(out / "junit.xml", "w") as f:
         f.write(junit_xml(results))
     return obj
 
 
-def run_gates(report_path: str | Path, out: str | Path, gates_path: str | Path | None = None,
+def run_gates(report_path: str | Path, out: str | Path, gates: str | Path | None = None,
               baseline_path: str | Path | None = None) -> dict:
     """Read the report (and baseline), evaluate the gates file, write gates.json / gates.md /
     junit.xml into `out`; returns the gates.json object (with `gates`: every result). Inputs are
     checked before anything is written, and no output may replace an input."""
     out = check_out_dir(out)
-    gates_file = Path(gates_path) if gates_path is not None else DEFAULT_GATES
+    gates_file = gates_path(gates)
     check_outputs([out / n for n in OUTPUT_FILES], {"report": report_path, "baseline": baseline_path, "gates file": gates_file})
     report = read_report(report_path)
     gates = load_gates(gates_file)
@@ -327,7 +375,7 @@ def run_gates(report_path: str | Path, out: str | Path, gates_path: str | Path |
     baseline = read_report(baseline_path) if baseline_path is not None else None
     results = evaluate_gates(report, gates, baseline, report_where=report_path,
                              baseline_where=baseline_path if baseline_path is not None else "baseline")
-    return write_gate_outputs(out, results, {"report": str(report_path), "gates_file": gates["path"],
+    return write_gate_outputs(out, results, {"report": str(report_path), "gates_file": gates["path"], "profile": gates["profile"],
                                              "baseline": None if baseline_path is None else str(baseline_path)})
 
 

@@ -107,6 +107,20 @@ def host_check_compiled(planner_rt, model, schedule, pcfg, batch, host, runs: in
             "relative_error_wall": _errors(pred, meas["stages"], meas["total"]), "relative_error_roofline": {}}
 
 
+def _host_reference(host_rows: dict) -> dict:
+    """The reference workload timed in this run (toolchain.latency.host.reference_workload) and each
+    host row's total p50 scaled to the machine the host-latency bound was set on: what the
+    `latency.host_compiled_p50` gate reads, so that a 5x slower planning call fails on any machine
+    while a slower machine alone does not."""
+    from toolchain.latency.host import REFERENCE_NOMINAL_MS, reference_ms
+
+    ref = reference_ms()
+    scale = REFERENCE_NOMINAL_MS / ref
+    for h in host_rows.values():
+        h["total_scaled"] = {k: round(v * scale, 3) for k, v in h["measured"]["cpu_total"].items()}
+    return {"ms": round(ref, 4), "nominal_ms": REFERENCE_NOMINAL_MS, "scale": round(scale, 4)}
+
+
 def target_predictions(planner, model, batch, profiles: list[str]) -> dict:
     """The deployable in its deployed form priced on every target profile."""
     modes = (model.state.int8_kernel, model.state.fp16)
@@ -169,12 +183,15 @@ def _check_splits(data_dir: Path, features: dict | None = None) -> None:
 def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, out: Path, student_path: Path | None = None,
              scenes: int = 32, runs: int = 20, bank: Path | None = None, tiers: tuple = ("one_shot", "closed_loop"),
              closed_loop_scenarios: int | None = None, chunk: int = 32, quiet: bool = False, seed: int = 0,
-             host_profile: str | Path | None = None, engine: str = "auto") -> dict | None:
+             host_profile: str | Path | None = None, engine: str = "auto", gates: str | Path | None = None,
+             max_scenes: int | None = None) -> dict | None:
     """engine: how the deployable plans for fidelity (auto: its compiled CPU runtime on the CPU,
     built once per artifact and host and cached, else eager; eager: the reference). `bank`: the
     benchmark bank the fidelity tiers run on (`tiers`; without a bank, none: their gates fail
-    closed). Under torchrun the tiers are sharded across the ranks; rank 0 does the rest and writes
-    the report (other ranks return None)."""
+    closed). `gates`: the gates profile or file whose fidelity gates the tiers stop on (its
+    [sequential] design; default: the `default` profile); `max_scenes`: the one-shot tier's budget
+    (entries in bank order; default all). Under torchrun the tiers are sharded across the ranks;
+    rank 0 does the rest and writes the report (other ranks return None)."""
     from quant.artifact import artifact_dataset, cpu_runtime, default_planner, load_artifact, planner_config
     from quant.calibrate import ade_fde, plan_scenes
     from teacher.train import load_model
@@ -192,10 +209,15 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     bk = None
     if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1 and (bank is None or not tiers):
         raise InputError(None, "under torchrun validate shards only the bank's tiers: give --bank (and a tier), or run one process")
+    from toolchain.gate import load_gates
+
+    gates_doc = load_gates(gates)                      # an unknown profile or a damaged file: before any work
+    budgets = {}
     if bank is not None and tiers:
         from toolchain.evaluation.bank import load_bank
 
         bk = load_bank(bank)
+        budgets = tier_budgets(bk, tiers, closed_loop_scenarios, max_scenes, chunk, gates_doc)
     if student_path is not None:
         load_model(student_path, kinds=("sdd-student",))
     deploy, manifest = load_artifact(artifact, int8_kernel="int", fp16="emulate")
@@ -232,8 +254,9 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         from toolchain.evaluation.tiers import shard_from_env
 
         shard = shard_from_env()
-        fidelity.update(_tiers(bk, teacher, teacher_path, dplanner, student_path, schedule, pcfg, manifest, tiers, closed_loop_scenarios,
-                               chunk, seed, shard, quiet, out, figures))
+        fidelity.update(_tiers(bk, teacher, teacher_path, dplanner, f"{manifest['manifest_sha256']}-{engine}", student_path, schedule,
+                               pcfg, manifest, tiers, budgets, chunk, closed_loop_scenarios, seed, shard, quiet, out, figures))
+        fidelity["gates_profile"] = gates_doc["profile"]
         if not shard.main:
             return None
     tplans = plan_scenes(teacher, schedule, pcfg, val, idx, 16, seed)
@@ -260,6 +283,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         host_rows["deployable_compiled"] = host_check_compiled(dplanner, deploy, schedule, pcfg, batch, host, runs)
     host_rows["teacher"] = host_check(Planner(teacher, schedule, pcfg), teacher, batch, host, max(3, runs // 4), "fp32")
     latency = {"scenes": 1, "candidates": K, "host_profile": host.path, "host": host_rows}
+    latency["host_reference"] = _host_reference(host_rows)
     if student_path is not None:
         student, _ = load_model(student_path, kinds=("sdd-student",))
         latency["host"]["student"] = host_check(Planner(student, schedule, pcfg), student, batch, host, runs, "fp32")
@@ -286,68 +310,135 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     return report
 
 
-def _tiers(bank, teacher, teacher_path, dplanner, student_path, schedule, pcfg, manifest, tiers, closed_loop_scenarios, chunk, seed,
-           shard, quiet, out: Path, figures: list) -> dict:
-    """The bank's tiers for the teacher (reference, cached by its digest, the bank and the settings)
-    and the deployable (and the FP32 student's one-shot plans, for the ADE to it): the fidelity
-    report's `one_shot`, `closed_loop` and `open_loop.ade_to_student_m`."""
+STUDENT_ADE_SCENES = 512     # one-shot entries the deployable's ADE to its FP32 student is read over (a median)
+
+
+def tier_budgets(bank, tiers, closed_loop_scenarios, max_scenes, chunk, gates) -> dict:
+    """Each tier's entries, budget and sequential monitor, checked before any work: a budget below
+    one chunk, or fewer scenes than the gates' design needs, is bad input."""
+    from toolchain.evaluation.sequential import Monitor, look_points, rules_for
+    from toolchain.evaluation.tiers import closed_loop_entries, scene_of
+
+    out = {}
+    design = gates["sequential"] if gates else None
+    for tier in tiers:
+        entries = bank.one_shot if tier == "one_shot" else closed_loop_entries(bank, closed_loop_scenarios)
+        budget = min(max_scenes or len(entries), len(entries)) if tier == "one_shot" else len(entries)
+        if max_scenes is not None and tier == "one_shot" and max_scenes < chunk:
+            raise InputError(None, f"--max-scenes {max_scenes} is below one chunk ({chunk} entries): nothing could be looked at")
+        rules = [r for r in rules_for(gates, tier) if r.planner == "deployable"] if gates else []
+        monitor = None
+        if design is not None and rules:
+            try:
+                points = look_points(entries, chunk, budget, design, lambda e: scene_of(bank, e))
+            except ValueError as e:
+                raise InputError(bank.path, f"{tier}: {e} (gates {gates['path']})") from None
+            monitor = Monitor(rules, "teacher", points, design)
+        out[tier] = {"entries": len(entries), "budget": budget, "monitor": monitor}
+    return out
+
+
+def _tiers(bank, teacher, teacher_path, dplanner, deploy_digest, student_path, schedule, pcfg, manifest, tiers, budgets, chunk,
+           closed_loop_scenarios, seed, shard, quiet, out: Path, figures: list) -> dict:
+    """The bank's tiers for the teacher (reference) and the deployable (and the FP32 student's one-shot
+    plans, for the ADE to it): the fidelity report's `one_shot`, `closed_loop` and
+    `open_loop.ade_to_student_m`. Each tier runs to its budget or, with a sequential monitor, until
+    its gates are resolved. Both planners' rows are cached by their digests, the bank and the
+    settings (~/.cache/sddt/eval), checkpointed at every look: a later run, or a killed one run
+    again, plans only what is not there yet."""
     from teacher.train import load_model
     from toolchain.dataset.features import FeatureConfig
     from toolchain.evaluation.bank_eval import report_tier
     from toolchain.evaluation.baselines import IDMPlanner, SDDPlannerAdapter
-    from toolchain.evaluation.tiers import (TierSettings, cache_key, load_cached, one_shot_plans, plan_ade, run_closed_loop_tier,
-                                            run_one_shot, store_cached)
+    from toolchain.evaluation.tiers import (TierSettings, cache_key, known_rows, load_cached, one_shot_plans, plan_ade, prefix_result,
+                                            run_closed_loop_tier, run_one_shot, store_cached)
     from toolchain.planning.planner import Planner
 
     fcfg = FeatureConfig(**manifest["features"])
     settings = TierSettings(seed=seed, chunk=chunk, closed_loop_scenarios=closed_loop_scenarios)
-    tdig = _teacher_digest(teacher_path)
+    digests = {"teacher": _teacher_digest(teacher_path), "deployable": deploy_digest}
     pc = {"timesteps": [int(t) for t in dplanner.make_sampler().timesteps], "cfg": repr(pcfg), "schedule": manifest.get("schedule")}
     res_all: dict = {}
     outp: dict = {"bank": {"path": str(bank.path), "digest": bank.digest}, "tier_settings": settings.key()}
     for tier in tiers:
-        key = cache_key(tdig, bank.digest, tier, settings, fcfg, pc)
-        # rank 0 decides hit or miss for every rank (the ranks must run the same planners)
-        ref = load_cached(key) if shard.main else None
-        if not shard.gather(ref is not None)[0]:
-            ref = None
-        elif not shard.main:
-            ref = {"rows": []}                 # a hit: this rank does not run the teacher (rank 0 reports it)
-        planners = {"deployable": SDDPlannerAdapter(dplanner)}
-        if ref is None:
-            planners = {"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)), **planners}
-        planners["idm"] = IDMPlanner()
+        b = budgets[tier]
+        keys = {n: cache_key(d, bank.digest, tier, settings, fcfg, pc) for n, d in digests.items()}
+        # rank 0 reads the caches for every rank (the ranks must skip the same chunks)
+        cached = shard.gather({n: load_cached(k) for n, k in keys.items()} if shard.main else None)[0]
+        known = {n: known_rows(r) for n, r in cached.items() if r}
+        stored = {n: len(r["rows"]) if r else 0 for n, r in cached.items()}
+
+        def checkpoint(merged, keys=keys, stored=stored, known=known):
+            for n, k in keys.items():
+                got = {**known.get(n, {}), **merged.get(n, {})}
+                res = prefix_result(got)
+                if res is not None and len(res["rows"]) > stored[n]:
+                    store_cached(k, res)
+                    stored[n] = len(res["rows"])
+
+        planners = {"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)), "deployable": SDDPlannerAdapter(dplanner),
+                    "idm": IDMPlanner()}
+        common = dict(quiet=quiet, monitor=b["monitor"], known=known, on_look=checkpoint)
         if tier == "one_shot":
-            res = run_one_shot(bank, planners, fcfg, settings, shard, quiet=quiet)
+            res = run_one_shot(bank, planners, fcfg, settings, shard, budget=b["budget"], **common)
         else:
-            res = run_closed_loop_tier(bank, planners, fcfg, settings, shard, quiet=quiet,
-                                       worst_of=None if ref is not None else ("teacher", "deployable"))
+            res = run_closed_loop_tier(bank, planners, fcfg, settings, shard, worst_of=("teacher", "deployable"), **common)
         worst = res.pop("worst", None)
-        if ref is None:
-            if shard.main:
-                store_cached(key, res["teacher"])
-        else:
-            res["teacher"] = dict(ref, cached=True)
-        res = {"teacher": res["teacher"], "deployable": res["deployable"], "idm": res["idm"]}
+        stopped = res.pop("stopped_at", None)
         if not shard.main:
             continue
+        checkpoint({n: {i: (r, None if "plans" not in res[n] else res[n]["plans"][i]) for i, r in enumerate(res[n]["rows"])}
+                    for n in keys})
+        for n in keys:
+            res[n]["cached"] = len(known.get(n, {})) >= len(res[n]["rows"])
+        res = {"teacher": res["teacher"], "deployable": res["deployable"], "idm": res["idm"]}
         rep = report_tier(tier, bank, res, "teacher", settings)
-        rep["teacher_cache"] = {"key": key, "hit": ref is not None}
+        rep["cache"] = {n: {"key": k, "rows_cached_before": len(known.get(n, {}))} for n, k in keys.items()}
+        rep["budget"] = {"entries": b["entries"], "budget": b["budget"], "evaluated": len(res["teacher"]["rows"])}
+        if b["monitor"] is not None:
+            _sequential_report(rep, res, b["monitor"], stopped)
         outp[tier] = rep
         res_all[tier] = res
         if tier == "closed_loop" and worst is not None:
             figures.extend(_closed_loop_figure(out, {n: ([worst["rollouts"][n]], [worst["rows"][n]]) for n in ("teacher", "deployable")}))
     if "one_shot" in tiers and student_path is not None:
+        n = len(res_all["one_shot"]["deployable"]["rows"]) if shard.main else 0
+        n = min(shard.gather(n)[0], STUDENT_ADE_SCENES)
         student, _ = load_model(student_path, kinds=("sdd-student",))
-        splans = one_shot_plans(bank, SDDPlannerAdapter(Planner(student, schedule, pcfg)), fcfg, settings, shard, quiet=quiet)
+        splans = one_shot_plans(bank, SDDPlannerAdapter(Planner(student, schedule, pcfg)), fcfg, settings, shard, quiet=quiet, budget=n)
         if shard.main:
-            d = plan_ade({"deployable": res_all["one_shot"]["deployable"], "student": {"plans": splans}}, "deployable", "student")
-            outp["open_loop"] = {"ade_to_student_m": d["ade_m"], "fde_to_student_m": d["fde_m"], "student_scenes": "bank one-shot"}
+            d = plan_ade({"deployable": {"plans": res_all["one_shot"]["deployable"]["plans"][:n]}, "student": {"plans": splans}},
+                         "deployable", "student")
+            outp["open_loop"] = {"ade_to_student_m": d["ade_m"], "fde_to_student_m": d["fde_m"], "student_scenes": f"bank one-shot, first {n}"}
     if shard.main:
         for tier in tiers:
             rows = {n: r["rows"] for n, r in res_all[tier].items()}
             write_json(out / f"{tier}_rows.json", {"bank": bank.digest, "rows": rows})
     return outp
+
+
+def _sequential_report(rep: dict, res: dict, monitor, stopped: int | None) -> None:
+    """The tier's overall deltas as the repeated intervals of the look it stopped at (what the gates
+    read), the looks, and what each gate could resolve at the full budget."""
+    import math
+
+    from toolchain.evaluation.tiers import EXTRA, SCORES, _r
+
+    rows = {n: r["rows"] for n, r in res.items()}
+    k = monitor.stopped["look"] - 1
+    for planner in rep["deltas"]:
+        for key in SCORES + EXTRA:
+            if key in rep["deltas"][planner]:
+                rep["deltas"][planner][key] = _r(dict(monitor.stat(rows, planner, key, k), fixed_sample=rep["deltas"][planner][key]))
+    seq = monitor.report()
+    frac = monitor.points[k]["fraction"]
+    seq["resolvable_half_width_at_budget"] = {}
+    for r in monitor.rules:
+        st = monitor.stat(rows, r.planner, r.key, k)
+        se = st.get("se")
+        seq["resolvable_half_width_at_budget"][r.name] = None if se is None or not math.isfinite(se) else \
+            round(monitor.c[-1] * se * math.sqrt(frac), 4)
+    rep["sequential"] = seq
 
 
 WORST_CASES = 3

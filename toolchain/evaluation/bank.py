@@ -57,6 +57,7 @@ BANK_KIND = "sdd-bench-bank"
 BANK_VERSION = 2
 KINDS = ("pedestrian_crossing", "cyclist", "parked_car", "queue", "slow_leader", "intersection", "merge", "curve", "free_road")
 LABEL_EVERY = 5          # frames between the labeller's looks at a window
+LOG_CACHE = 96           # decoded logs a loaded bank keeps (about three chunks of one-shot rows)
 ONE_SHOT_LABEL_FRAMES = 41   # the frames a one-shot entry's tags are read over (the tracked 4 s)
 
 
@@ -355,11 +356,16 @@ class Bank:
         return self.doc["closed_loop"]
 
     def log(self, i: int):
+        """Log i, read on demand; the last LOG_CACHE logs read are kept (a tier walks the bank in order)."""
         from toolchain.logformat.reader import read_log
 
-        if i not in self._logs:
+        if i in self._logs:
+            self._logs[i] = self._logs.pop(i)             # most recently used last
+        else:
             # the schema was checked when the bank was built; `verified`: the bytes are those (SHA-256)
             self._logs[i] = read_log(self.logs_dir / self.doc["logs"][i]["file"], schema_checked=self.verified)
+            while len(self._logs) > LOG_CACHE:
+                self._logs.pop(next(iter(self._logs)))
         return self._logs[i]
 
     def log_hashes(self) -> set[str]:

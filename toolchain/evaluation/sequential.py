@@ -196,7 +196,12 @@ def look_points(entries: list[dict], chunk: int, budget: int, design: Sequential
     ends = [e for e in ends if first_seen[e - 1] >= design.min_scenes] or [n]
     if ends[-1] != n:
         ends.append(n)
-    return [{"entries": e, "scenes": first_seen[e - 1], "fraction": first_seen[e - 1] / total} for e in ends]
+    kept: list[int] = []
+    for e in ends:                       # a look that adds no scene to the one before it is no look: the later one stays
+        if kept and first_seen[kept[-1] - 1] == first_seen[e - 1]:
+            kept.pop()
+        kept.append(e)
+    return [{"entries": e, "scenes": first_seen[e - 1], "fraction": first_seen[e - 1] / total} for e in kept]
 
 
 class Monitor:

@@ -130,22 +130,30 @@ def chunk_seed(seed: int, chunk: int) -> int:
 
 # ---- the bank's scenes as the planner sees them ---------------------------------------------------
 class _Logs:
-    """Per-log tables (sample extractor, tracks) built once per process."""
+    """Per-log tables (sample extractor, tracks), each built once per process and kept for the
+    last LOG_CACHE logs used (a tier walks the bank in order)."""
 
     def __init__(self, bank, fcfg: FeatureConfig):
-        self.bank, self.fcfg = bank, fcfg
+        from toolchain.evaluation.bank import LOG_CACHE
+
+        self.bank, self.fcfg, self.keep = bank, fcfg, LOG_CACHE
         self._ex: dict = {}
         self._tr: dict = {}
 
+    def _get(self, table: dict, li: int, make):
+        if li in table:
+            table[li] = table.pop(li)
+        else:
+            table[li] = make()
+            while len(table) > self.keep:
+                table.pop(next(iter(table)))
+        return table[li]
+
     def extractor(self, li: int) -> SampleExtractor:
-        if li not in self._ex:
-            self._ex[li] = SampleExtractor(self.bank.log(li), self.fcfg, li)
-        return self._ex[li]
+        return self._get(self._ex, li, lambda: SampleExtractor(self.bank.log(li), self.fcfg, li))
 
     def tracks(self, li: int):
-        if li not in self._tr:
-            self._tr[li] = tracks(self.bank.log(li))
-        return self._tr[li]
+        return self._get(self._tr, li, lambda: tracks(self.bank.log(li)))
 
 
 def _check_fits(bank, entries, fcfg: FeatureConfig, tier: str) -> None:
@@ -191,64 +199,115 @@ def track_plan(e0: np.ndarray, plan_w: np.ndarray, wheelbase: float, steps: int 
     return np.asarray(out)
 
 
+def _blocks(n: int, monitor) -> list[tuple[int, int]]:
+    """The entry ranges evaluated between looks: the monitor's planned looks, else one block."""
+    ends = [p["entries"] for p in monitor.points] if monitor is not None else [n]
+    return list(zip([0] + ends[:-1], ends))
+
+
+def _look(shard: Shard, monitor, k: int, local: dict, hi: int, on_look=None) -> bool:
+    """After block k: every rank's rows so far, in bank order, to `on_look` ({planner: {index: (row,
+    plan)}}: a checkpoint) and to the monitor (rank 0 decides, the ranks follow its decision)."""
+    parts = shard.gather(local)
+    stop = False
+    if shard.main:
+        merged = {}
+        for name in local:
+            merged[name] = {}
+            for part in parts:
+                merged[name].update(part[name])
+        if on_look is not None:
+            on_look(merged)
+        stop = monitor.look(k, {name: [got[i][0] for i in range(hi)] for name, got in merged.items()})
+    return bool(shard.gather(stop)[0])
+
+
+def _known_chunk(known: dict | None, name: str, idx: list[int]) -> dict | None:
+    got = (known or {}).get(name)
+    if got is not None and all(i in got for i in idx):
+        return {i: got[i] for i in idx}
+    return None
+
+
 def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
-                 metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "one-shot", shard_dir: Path | None = None) -> dict:
+                 metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "one-shot", shard_dir: Path | None = None,
+                 budget: int | None = None, monitor=None, known: dict | None = None, on_look=None) -> dict:
     """{planner: {"rows": [row per entry, bank order], "plans": (S, F, 2) float32 ego frame}} merged over
-    the shards. `planners` must hold "idm" (the EP reference); it is scored like the others."""
+    the shards. `planners` must hold "idm" (the EP reference); it is scored like the others.
+    `budget`: the first N entries (all by default); `monitor` (sequential.Monitor): looks after its
+    planned blocks and stops when it says so (the result then covers the entries up to that look,
+    and carries "stopped_at"); `known`: {planner: {entry index: (row, plan)}} rows already computed
+    (a cache, a resumed run), used instead of planning a chunk they cover; `on_look`: called on rank 0
+    at each look with every row so far ({planner: {index: (row, plan)}}), to checkpoint them."""
     from toolchain.evaluation.baselines import IDMPlanner
 
     entries = bank.one_shot
     _check_fits(bank, entries, fcfg, "one_shot")
+    n = min(budget or len(entries), len(entries))
     planners = dict(planners)
     planners.setdefault("idm", IDMPlanner())
-    order = ["idm"] + [n for n in planners if n != "idm"]
+    order = ["idm"] + [n_ for n_ in planners if n_ != "idm"]
     logs = _Logs(bank, fcfg)
     F = fcfg.future
     steps = min(ONE_SHOT_STEPS, F)
-    chunks = _chunks(len(entries), settings.chunk)
-    mine = [c for c in range(len(chunks)) if shard.owns(c)]
-    local: dict = {n: {} for n in order}
-    seconds = {n: 0.0 for n in order}
-    with Progress(sum(len(chunks[c]) for c in mine), label, unit="scene", quiet=quiet or not shard.main) as bar:
-        for c in mine:
-            idx = chunks[c]
-            samples = [logs.extractor(entries[i]["log"]).sample(entries[i]["frame"]) for i in idx]
-            batch = _batch(samples)
-            style = torch.tensor([STYLES.index(entries[i]["style"]) for i in idx])
-            ref_prog: dict = {}
-            for name in order:
-                t0 = time.perf_counter()
-                plans = planners[name].plan(batch, style=style, seed=chunk_seed(settings.seed, c)).numpy()
-                for j, i in enumerate(idx):
-                    e = entries[i]
-                    log = bank.log(e["log"])
-                    f = e["frame"]
-                    e0 = log.ego[f]
-                    pw = from_ego(plans[j, :, :2], e0[:2], float(e0[2]))
-                    plan_w = np.column_stack([pw, _wrap(plans[j, :, 2] + e0[2])])
-                    traj = track_plan(e0, plan_w, log.wheelbase, steps)
-                    frames = np.arange(f, f + steps + 1)
-                    route = route_polyline(log, int(log.t_ns[f]))
-                    expert = log.ego[frames, :3]
-                    if name == "idm":
-                        ref_prog[i] = max(route_progress(expert, route), route_progress(traj, route))
-                    agents = agents_on(logs.tracks(e["log"]), frames)
-                    m = score_trajectory(traj, log.ego_size, agents, log.map.drivable_area, route, ref_prog[i], e["style"], metric_cfg)
-                    row = _row(m, e, bank)
-                    hor = min(F, log.num_frames - 1 - f)
-                    row["ade"], row["fde"] = displacement_errors(plan_w[:hor], log.ego[f + 1:f + hor + 1, :3])
-                    row["speed"] = float(style_statistics(traj, agents, log.ego_size)["speed"])
-                    local[name][i] = (row, plans[j, :, :2].astype(np.float32))
-                seconds[name] += time.perf_counter() - t0
-            bar.update(len(idx))
-    return _merge(shard, local, seconds, len(entries), F, shard_dir, "one_shot")
+    chunks = _chunks(n, settings.chunk)
+    local: dict = {n_: {} for n_ in order}
+    seconds = {n_: 0.0 for n_ in order}
+    done = n
+    with Progress(sum(len(ch) for c, ch in enumerate(chunks) if shard.owns(c)), label, unit="scene", quiet=quiet or not shard.main) as bar:
+        for k, (lo, hi) in enumerate(_blocks(n, monitor)):
+            for c in range(len(chunks)):
+                idx = chunks[c]
+                if not shard.owns(c) or not lo <= idx[0] < hi:
+                    continue
+                samples = [logs.extractor(entries[i]["log"]).sample(entries[i]["frame"]) for i in idx]
+                batch = _batch(samples)
+                style = torch.tensor([STYLES.index(entries[i]["style"]) for i in idx])
+                ref_prog: dict = {}
+                for name in order:
+                    have = _known_chunk(known, name, idx) if name != "idm" else None
+                    if have is not None:
+                        local[name].update(have)
+                        continue
+                    t0 = time.perf_counter()
+                    plans = planners[name].plan(batch, style=style, seed=chunk_seed(settings.seed, c)).numpy()
+                    for j, i in enumerate(idx):
+                        e = entries[i]
+                        log = bank.log(e["log"])
+                        f = e["frame"]
+                        e0 = log.ego[f]
+                        pw = from_ego(plans[j, :, :2], e0[:2], float(e0[2]))
+                        plan_w = np.column_stack([pw, _wrap(plans[j, :, 2] + e0[2])])
+                        traj = track_plan(e0, plan_w, log.wheelbase, steps)
+                        frames = np.arange(f, f + steps + 1)
+                        route = route_polyline(log, int(log.t_ns[f]))
+                        expert = log.ego[frames, :3]
+                        if name == "idm":
+                            ref_prog[i] = max(route_progress(expert, route), route_progress(traj, route))
+                        agents = agents_on(logs.tracks(e["log"]), frames)
+                        m = score_trajectory(traj, log.ego_size, agents, log.map.drivable_area, route, ref_prog[i], e["style"], metric_cfg)
+                        row = _row(m, e, bank)
+                        hor = min(F, log.num_frames - 1 - f)
+                        row["ade"], row["fde"] = displacement_errors(plan_w[:hor], log.ego[f + 1:f + hor + 1, :3])
+                        row["speed"] = float(style_statistics(traj, agents, log.ego_size)["speed"])
+                        local[name][i] = (row, plans[j, :, :2].astype(np.float32))
+                    seconds[name] += time.perf_counter() - t0
+                bar.update(len(idx))
+            if monitor is not None and _look(shard, monitor, k, local, hi, on_look):
+                done = hi
+                break
+    out = _merge(shard, local, seconds, done, F, shard_dir, "one_shot")
+    if monitor is not None:
+        out["stopped_at"] = done
+    return out
 
 
 def one_shot_plans(bank, planner, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(), quiet: bool = False,
-                   label: str = "one-shot plans") -> np.ndarray:
+                   label: str = "one-shot plans", budget: int | None = None) -> np.ndarray:
     """(S, F, 2) float32 one planner's one-shot plans (ego frame) with the tier's chunks and noise, not
-    tracked or scored (what an ADE between two planners needs), merged over the shards."""
-    entries = bank.one_shot
+    tracked or scored (what an ADE between two planners needs), merged over the shards; the first
+    `budget` entries (all by default)."""
+    entries = bank.one_shot[:budget] if budget else bank.one_shot
     _check_fits(bank, entries, fcfg, "one_shot")
     logs = _Logs(bank, fcfg)
     chunks = _chunks(len(entries), settings.chunk)
@@ -289,12 +348,14 @@ def closed_loop_entries(bank, n: int | None) -> list[dict]:
 
 def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
                          metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "closed-loop", shard_dir: Path | None = None,
-                         worst_of: tuple[str, str] | None = None) -> dict:
+                         worst_of: tuple[str, str] | None = None, monitor=None, known: dict | None = None, on_look=None) -> dict:
     """{planner: {"rows": [...]}} over the bank's closed-loop windows (the first
     `settings.closed_loop_scenarios`), merged over the shards; EP against the better of the expert's
     and the IDM baseline's progress. `worst_of` (reference, planner): also keep the two rollouts of
     the scenario where the planner's PDMS falls farthest below the reference's, as
-    result["worst"] = {"drop", "rollouts": {name: Rollout}, "rows": {name: row}} (for a figure)."""
+    result["worst"] = {"drop", "rollouts": {name: Rollout}, "rows": {name: row}} (for a figure).
+    `monitor` and `known`: as in run_one_shot (a window whose reference rows are known is not
+    driven again, and then has no rollout for the figure)."""
     from toolchain.evaluation.baselines import IDMPlanner
 
     entries = closed_loop_entries(bank, settings.closed_loop_scenarios)
@@ -303,44 +364,58 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
     planners.setdefault("idm", IDMPlanner())
     order = ["idm"] + [n for n in planners if n != "idm"]
     logs = _Logs(bank, fcfg)
-    chunks = _chunks(len(entries), settings.chunk)
-    mine = [c for c in range(len(chunks)) if shard.owns(c)]
-    local: dict = {n: {} for n in order}
-    seconds = {n: 0.0 for n in order}
-    total = sum(len(chunks[c]) * entries[chunks[c][0]]["steps"] for c in mine) * len(order)
+    n = len(entries)
+    chunks = _chunks(n, settings.chunk)
+    local: dict = {n_: {} for n_ in order}
+    seconds = {n_: 0.0 for n_ in order}
+    total = sum(len(ch) * entries[ch[0]]["steps"] for c, ch in enumerate(chunks) if shard.owns(c)) * len(order)
     kept: dict = {}
     worst = None
+    done = n
     with Progress(total, label, unit="scenario-step", quiet=quiet or not shard.main) as bar:
-        for c in mine:
-            scs = [Scenario(bank.log(entries[i]["log"]), entries[i]["id"], entries[i]["start"], entries[i]["steps"],
-                            entries[i]["style"], logs.tracks(entries[i]["log"])) for i in chunks[c]]
-            ref: dict = {}
-            for name in order:
-                t0 = time.perf_counter()
-                roll = run_closed_loop(scs, planners[name], fcfg, reactive=settings.reactive, seed=chunk_seed(settings.seed, c), quiet=True)
-                for i, sc, r in zip(chunks[c], scs, roll):
-                    route = sc.route()
-                    if name == "idm":
-                        ref[i] = max(route_progress(sc.expert, route), route_progress(r.trajectory, route))
-                    m = score_trajectory(r.trajectory, sc.log.ego_size, r.agents, sc.log.map.drivable_area, route, ref[i], sc.style, metric_cfg)
-                    row = _row(m, entries[i], bank)
-                    row["ade"], row["fde"] = displacement_errors(r.trajectory, sc.expert)
-                    row["speed"] = float(style_statistics(r.trajectory, r.agents, sc.log.ego_size)["speed"])
-                    local[name][i] = (row, None)
-                seconds[name] += time.perf_counter() - t0
-                if worst_of and name in worst_of:
-                    kept[name] = roll
-                bar.update(len(scs) * entries[chunks[c][0]]["steps"])
-            if worst_of and all(n in kept for n in worst_of):
-                a, b = worst_of
-                drops = [local[b][i][0]["pdms"] - local[a][i][0]["pdms"] for i in chunks[c]]
-                j = int(np.argmin(drops))
-                if worst is None or drops[j] < worst["drop"]:
-                    i = chunks[c][j]
-                    worst = {"drop": drops[j], "index": i, "rollouts": {n: kept[n][j] for n in worst_of},
-                             "rows": {n: local[n][i][0] for n in worst_of}}
-            kept.clear()
-    out = _merge(shard, local, seconds, len(entries), None, shard_dir, "closed_loop")
+        for k, (lo, hi) in enumerate(_blocks(n, monitor)):
+            for c in range(len(chunks)):
+                if not shard.owns(c) or not lo <= chunks[c][0] < hi:
+                    continue
+                scs = [Scenario(bank.log(entries[i]["log"]), entries[i]["id"], entries[i]["start"], entries[i]["steps"],
+                                entries[i]["style"], logs.tracks(entries[i]["log"])) for i in chunks[c]]
+                ref: dict = {}
+                for name in order:
+                    have = _known_chunk(known, name, chunks[c]) if name != "idm" else None
+                    if have is not None:
+                        local[name].update(have)
+                        bar.update(len(scs) * entries[chunks[c][0]]["steps"])
+                        continue
+                    t0 = time.perf_counter()
+                    roll = run_closed_loop(scs, planners[name], fcfg, reactive=settings.reactive, seed=chunk_seed(settings.seed, c), quiet=True)
+                    for i, sc, r in zip(chunks[c], scs, roll):
+                        route = sc.route()
+                        if name == "idm":
+                            ref[i] = max(route_progress(sc.expert, route), route_progress(r.trajectory, route))
+                        m = score_trajectory(r.trajectory, sc.log.ego_size, r.agents, sc.log.map.drivable_area, route, ref[i], sc.style, metric_cfg)
+                        row = _row(m, entries[i], bank)
+                        row["ade"], row["fde"] = displacement_errors(r.trajectory, sc.expert)
+                        row["speed"] = float(style_statistics(r.trajectory, r.agents, sc.log.ego_size)["speed"])
+                        local[name][i] = (row, None)
+                    seconds[name] += time.perf_counter() - t0
+                    if worst_of and name in worst_of:
+                        kept[name] = roll
+                    bar.update(len(scs) * entries[chunks[c][0]]["steps"])
+                if worst_of and all(n_ in kept for n_ in worst_of):
+                    a, b = worst_of
+                    drops = [local[b][i][0]["pdms"] - local[a][i][0]["pdms"] for i in chunks[c]]
+                    j = int(np.argmin(drops))
+                    if worst is None or drops[j] < worst["drop"]:
+                        i = chunks[c][j]
+                        worst = {"drop": drops[j], "index": i, "rollouts": {n_: kept[n_][j] for n_ in worst_of},
+                                 "rows": {n_: local[n_][i][0] for n_ in worst_of}}
+                kept.clear()
+            if monitor is not None and _look(shard, monitor, k, local, hi, on_look):
+                done = hi
+                break
+    out = _merge(shard, local, seconds, done, None, shard_dir, "closed_loop")
+    if monitor is not None:
+        out["stopped_at"] = done
     if worst_of:
         cands = [w for w in shard.gather(worst) if w is not None]
         out["worst"] = min(cands, key=lambda w: (w["drop"], w["index"])) if cands else None
@@ -467,7 +542,8 @@ def cache_path(key: str) -> Path:
 
 
 def load_cached(key: str) -> dict | None:
-    """A planner's cached tier result ({"rows", "plans"?}) or None (absent or unreadable: recomputed)."""
+    """A planner's cached tier result ({"rows", "plans"?}: the rows of the tier's first entries, all
+    of them or the prefix a sequential run stopped at) or None (absent or unreadable: recomputed)."""
     from toolchain import safetensors_io, strict_json
 
     d = cache_path(key)
@@ -491,3 +567,24 @@ def store_cached(key: str, res: dict) -> None:
     if "plans" in res:
         safetensors_io.save(d / "plans.safetensors", {"plans": np.ascontiguousarray(res["plans"], dtype=np.float32)})
     write_json(d / "rows.json", {"rows": res["rows"], "seconds": res.get("seconds")})
+
+
+def known_rows(res: dict | None) -> dict:
+    """A cached result as the tier runners' `known` rows: {entry index: (row, plan or None)}."""
+    if not res:
+        return {}
+    plans = res.get("plans")
+    return {i: (r, None if plans is None else plans[i]) for i, r in enumerate(res["rows"])}
+
+
+def prefix_result(got: dict) -> dict | None:
+    """{index: (row, plan)} -> the cacheable result of its longest prefix 0..n-1 (None if empty)."""
+    n = 0
+    while n in got:
+        n += 1
+    if n == 0:
+        return None
+    out = {"rows": [got[i][0] for i in range(n)]}
+    if got[0][1] is not None:
+        out["plans"] = np.stack([got[i][1] for i in range(n)])
+    return out

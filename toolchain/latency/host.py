@@ -356,6 +356,42 @@ def stage_timer(cuda: bool, times: dict, cpu_times: dict | None = None):
     return stage
 
 
+# The reference workload's median on the machine the host-latency bound was set on (this
+# repository's 2-core x86_64 VM, torch 2.13.0+cpu, one thread; `sddt validate` reports the value it
+# measures beside it): host latencies are scaled by REFERENCE_NOMINAL_MS / the measured median, so a
+# bound set in milliseconds on that machine holds on a faster or slower one.
+REFERENCE_NOMINAL_MS = 1.0
+
+
+def reference_workload():
+    """A fixed single-thread workload of the planning call's kinds of work: a 256 x 256 GEMM, a
+    (4096, 64) x (64, 64) product and a pointwise exp over its result."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(256, 256, generator=g)
+    x = torch.randn(4096, 64, generator=g)
+    w = torch.randn(64, 64, generator=g) / 8
+
+    def run():
+        return float((a @ a).sum() + torch.exp(-(x @ w).abs()).sum())
+
+    return run
+
+
+def reference_ms(repeats: int = 31) -> float:
+    """The reference workload's median thread CPU time (ms, one thread: what steal does not inflate,
+    as the host rows' `cpu_total`)."""
+    run = reference_workload()
+    with host_threads():
+        for _ in range(3):
+            run()
+        ts = []
+        for _ in range(repeats):
+            c0 = time.thread_time()
+            run()
+            ts.append(time.thread_time() - c0)
+    return float(np.median(ts)) * 1e3
+
+
 def measure_stages(planner, batch, runs: int = 30, warmup: int = 3, seed: int = 0) -> dict:
     """Wall time per stage of real planning calls: p50 / p90 / p99 in ms (CUDA synchronised)."""
     import contextlib

@@ -481,6 +481,16 @@ def _decode(raw: _Raw) -> object:
         raise InputError(None, e.message + (f" at field {field}" if field else "")) from None
 
 
+def _decode_trusted(raw: _Raw) -> object:
+    """Bytes whose SHA-256 matches a record made after a full strict read of them (a bank's logs,
+    `schema_checked`): the C parser without the strict hooks gives the same value four times faster;
+    anything it cannot parse still goes through the strict path, for its exact message."""
+    try:
+        return json.loads(bytes(raw.data))
+    except (ValueError, RecursionError):
+        return _decode(raw)
+
+
 def _bad_field(data: bytes) -> str | None:
     """Path of the first number strict JSON refuses (error lines name the field); None if unknown."""
     try:
@@ -551,7 +561,7 @@ def _collect(path: Path, sink: _Sink, recover: bool, stats: dict, schema_checked
         if not ok:
             continue
         try:
-            msg = _decode(raw)
+            msg = _decode_trusted(raw) if schema_checked else _decode(raw)
         except InputError as e:
             if recover:
                 dropped += 1
@@ -842,9 +852,9 @@ def _run(path: str | Path, strict: bool, recover: bool, schema_checked: bool = F
 
 def read_log(path: str | Path, recover: bool = False, schema_checked: bool = False) -> DriveLog:
     """Decode a drive log or raise InputError naming the file and the first problem.
-    `schema_checked`: skip the per-message schema check (two thirds of the time), for a file whose
-    SHA-256 the caller has just verified against a record made after a full read of it (a bank's
-    logs); every other check still runs."""
+    `schema_checked`: skip the per-message schema check and the strict JSON hooks (most of the
+    time), for a file whose SHA-256 the caller has just verified against a record made after a full
+    read of it (a bank's logs); every other check still runs."""
     log, sink = _run(path, strict=True, recover=recover, schema_checked=schema_checked)
     if log is None:  # pragma: no cover - strict mode raises before this
         raise InputError(path, "could not be read")

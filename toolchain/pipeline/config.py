@@ -116,6 +116,8 @@ class ValidateStage:
     one_shot: bool = True             # the one-shot tier (every one-shot scene of the bank)
     closed_loop: bool = True          # the closed-loop tier
     closed_loop_scenarios: int = 0    # the first N of the bank's closed-loop windows; 0: all
+    max_scenes: int = 0               # the one-shot tier's budget, its first N entries; 0: all (the tiers stop
+                                      # earlier once the [gate] profile's fidelity gates are resolved)
     chunk: int = 32                   # scenes per planner batch (part of the results' identity)
     # processes the tiers are sharded over (torchrun, gloo; 1: in this process). A chunk's numbers do not
     # depend on the rank that ran it, but the thread count per process is part of the results' identity,
@@ -136,7 +138,8 @@ class ValidateStage:
 
 @dataclass(frozen=True)
 class GateStage:
-    """`sddt gate`: the gates file ("" = the shipped Table VI / fidelity gates) and a baseline report."""
+    """`sddt gate`: the gates profile (default, release) or file ("" = the default profile; validate's
+    tiers stop on its fidelity gates) and a baseline report."""
     gates: str = ""
     baseline: str = ""
 

@@ -55,7 +55,7 @@ from toolchain.gitrev import git_commit
 from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
 
 # bump a stage's version when its code changes what it writes: old cache entries then rerun
-STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "bench": 2, "validate": 3, "gate": 1}
+STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "bench": 2, "validate": 4, "gate": 1}
 UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "quantize": ("data", "distill"),
             "export": ("quantize",), "viz": ("data", "teacher", "distill", "export"), "bench": (), "validate": ("data", "teacher", "distill", "export", "bench"),
             "gate": ("validate",)}
@@ -391,8 +391,14 @@ class ValidateStage(Stage):
     def resolved(self):
         from toolchain.latency.profiles import load_profile
 
+        from toolchain.gate import load_gates
+
         load_profile(self.cfg.profile)       # an unknown target is bad input before anything is removed
-        return dict(key_dict(self.cfg), host_profile_sha256=sha256_file(self.host_profile()))
+        gates = load_gates(self.gates())     # so is an unknown gates profile; the tiers stop on its gates
+        return dict(key_dict(self.cfg), host_profile_sha256=sha256_file(self.host_profile()), gates_sha256=sha256_file(gates["path"]))
+
+    def gates(self) -> str | None:
+        return self.run.cfg.gate.gates or None
 
     def execute(self, quiet):
         from toolchain.validate import validate
@@ -405,7 +411,8 @@ class ValidateStage(Stage):
             r = validate(self.path("export"), self.path("teacher", "model"), self.path("data", "dataset"), c.profile, self.out,
                          student_path=self.path("distill", "model") if c.student else None, scenes=c.scenes, runs=c.runs,
                          bank=self.path("bench", "bank"), tiers=tiers, closed_loop_scenarios=c.closed_loop_scenarios or None,
-                         chunk=c.chunk, quiet=quiet, seed=c.seed, host_profile=self.host_profile())
+                         chunk=c.chunk, quiet=quiet, seed=c.seed, host_profile=self.host_profile(), gates=self.gates(),
+                         max_scenes=c.max_scenes or None)
         t = r["latency"]["target"] or {}
         out = {"ade_to_teacher_median_m": r["fidelity"]["open_loop"]["ade_m"]["median"],
                f"predicted_total_ms[{c.profile}]": t.get("total_ms")}
@@ -436,6 +443,8 @@ class ValidateStage(Stage):
                 "--chunk", str(c.chunk), "--seed", str(c.seed), "--host-profile", str(self.host_profile())]
         argv += ["--student", str(self.path("distill", "model"))] if c.student else []
         argv += ["--scenarios", str(c.closed_loop_scenarios)] if c.closed_loop_scenarios else []
+        argv += ["--max-scenes", str(c.max_scenes)] if c.max_scenes else []
+        argv += ["--gates", self.gates()] if self.gates() else []
         argv += [f for t, f in (("one_shot", "--no-one-shot"), ("closed_loop", "--no-closed-loop")) if t not in tiers]
         argv += ["--quiet"] if quiet else []
         # torchrun exits 1 whatever its workers' codes: a rank refusing its input leaves its one line here

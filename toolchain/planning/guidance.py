@@ -116,9 +116,22 @@ def agent_distances(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
     return torch.where(ctx.agents_valid[..., None], d, torch.full_like(d, float("inf")))
 
 
+EXP_CUT = 87.0   # exp(-q) for q beyond this is below float32's smallest normal number (1.2e-38)
+
+
+def gauss(d: torch.Tensor, sigma: float) -> torch.Tensor:
+    """exp(-d^2 / sigma^2), exactly 0 where it would be below 1.2e-38 (d > 9.3 sigma, and d = inf).
+    The same values as torch.exp wherever the result is a normal float; the cut keeps exp out of
+    the subnormal and underflow range, where its kernels take a slow path (on this CPU 12x the time
+    per element for subnormal results, 4x for underflow to 0: most waypoint-agent pairs are far
+    apart) and where the products that follow are slow too."""
+    q = d**2 / sigma**2
+    return torch.where(q < EXP_CUT, torch.exp(-q.clamp(max=EXP_CUT)), torch.zeros_like(q))
+
+
 def collision_energy(x: torch.Tensor, ctx: SceneContext, sigma_d: float = 2.5) -> torch.Tensor:
     d = agent_distances(x, ctx)
-    return torch.exp(-(d**2) / sigma_d**2).sum(dim=(1, 2))
+    return gauss(d, sigma_d).sum(dim=(1, 2))
 
 
 def desired_speed(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
@@ -196,12 +209,13 @@ def _segments(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return seg, seg.norm(dim=-1)
 
 
-def _energy_grad(diff, d, seg, n, vd, ctx: SceneContext, w_c, w_s, sigma_d: float) -> torch.Tensor:
+def _energy_grad(diff, d, seg, n, vd, ctx: SceneContext, w_c, w_s, sigma_d: float, e: torch.Tensor | None = None) -> torch.Tensor:
     """energy_grad from its pieces: diff = x - agents_future (M, N, F, 2), d its norms (inf for
-    invalid agents), seg / n the segments and their lengths, vd the benchmark speed (a constant)."""
+    invalid agents), seg / n the segments and their lengths, vd the benchmark speed (a constant);
+    e = gauss(d, sigma_d) when already computed."""
     # collision: d/dx_k exp(-|x_k - a_ik|^2 / s^2) = -2 / s^2 exp(.) (x_k - a_ik); exp(-inf^2) = 0
     # weights invalid agents out without multiplying an inf by 0
-    e = torch.exp(-(d**2) / sigma_d**2)
+    e = gauss(d, sigma_d) if e is None else e
     g_col = (e[..., None] * diff).sum(1) * (-2.0 / sigma_d**2)
     # speed: E = sum_k r_k^2, r_k = (|s_k| / DT - vd_k) / v_limit, s_k = x_k - x_{k-1};
     # dE/ds_k = 2 r_k / (v_limit DT) s_k / |s_k| (0 at a zero-length segment, as autograd's norm gives)
@@ -260,10 +274,11 @@ def guide(z0: torch.Tensor, norm, u, step_weight, ctx: SceneContext,
     v = n / DT
     vd = desired_speed(x0_m, ctx)
     w_c, w_s = _weights(x0_m, d, v, vd, u, ctx, cfg)
-    e_c = torch.exp(-(d**2) / cfg.sigma_d**2).sum(dim=(1, 2))
+    e = gauss(d, cfg.sigma_d)                                                # (M, N, F): the energy and its gradient share it
+    e_c = e.sum(dim=(1, 2))
     e_s = (((v - vd) / ctx.speed_limit[:, None]) ** 2).sum(-1)
     log = {"w_collision": w_c, "w_speed": w_s, "E_collision": e_c, "E_speed": e_s}
-    grad = _pullback(_energy_grad(diff, d, seg, n, vd, ctx, w_c, w_s, cfg.sigma_d), norm)
+    grad = _pullback(_energy_grad(diff, d, seg, n, vd, ctx, w_c, w_s, cfg.sigma_d, e), norm)
     dz = (0.3 + 1.2 * u) * cfg.eta * step_weight * grad                     # lambda(t) = 0.3 + 1.2 t / T
     moved = _push(dz, norm).norm(dim=-1).amax(-1)                            # largest waypoint move (m)
     scale = (cfg.max_step / moved.clamp(min=cfg.max_step)).reshape(-1, *([1] * (z0.dim() - 1)))

@@ -224,20 +224,38 @@ def agent_conflict(traj: torch.Tensor, v: torch.Tensor, d: torch.Tensor, ctx: Sc
     return hit
 
 
+OFFROAD_BLOCK = 1 << 21   # point-cell pairs per block of the eager off-road check (a few MB per tensor: cache-sized)
+
+
 def offroad_points(q: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
     """Points q (B, Q, 2) -> (B, Q) outside every lane cell by more than the tolerance (points
     farther than `dac_near` from every lane centre point are not judged: False; the scene's lanes
-    end there, and the map beyond is unknown to the planner)."""
-    u = ctx.lane_dir                                                                    # (B, L, 2)
+    end there, and the map beyond is unknown to the planner).
+
+    Every point is tested against every cell, (B, Q, L) pairs: a captured graph (compile, export)
+    fuses them into one pass; eagerly the scenes are taken a few at a time so that each of the
+    pairwise tensors fits the cache (the same values, scene by scene: bit for bit the batched
+    result)."""
+    lanes = (ctx.lane_dir, ctx.lane_pts, ctx.lane_half, ctx.lane_left, ctx.lane_right, ctx.lane_ok)
+    B, Q = q.shape[:2]
+    traced = torch.compiler.is_compiling() or torch.compiler.is_exporting() or not isinstance(B, int)
+    if traced or B == 1 or B * Q * ctx.lane_pts.shape[1] <= OFFROAD_BLOCK:     # (no guard on a symbolic batch)
+        return _offroad_points(q, *lanes, cfg)
+    per_scene = Q * ctx.lane_pts.shape[1]
+    step = max(1, OFFROAD_BLOCK // per_scene)
+    return torch.cat([_offroad_points(q[i:i + step], *(t[i:i + step] for t in lanes), cfg) for i in range(0, B, step)])
+
+
+def _offroad_points(q, u, pts, half, left, right, ok, cfg: SafetyConfig) -> torch.Tensor:
     n = torch.stack([-u[..., 1], u[..., 0]], -1)
-    s = torch.bmm(q, u.transpose(1, 2)) - (ctx.lane_pts * u).sum(-1)[:, None]          # (B, Q, L)
-    lat = torch.bmm(q, n.transpose(1, 2)) - (ctx.lane_pts * n).sum(-1)[:, None]
+    s = torch.bmm(q, u.transpose(1, 2)) - (pts * u).sum(-1)[:, None]                    # (B, Q, L)
+    lat = torch.bmm(q, n.transpose(1, 2)) - (pts * n).sum(-1)[:, None]
     tol = cfg.dac_tolerance
-    inside = ((s.abs() <= ctx.lane_half[:, None]) & (lat <= ctx.lane_left[:, None] + tol)
-              & (lat >= -ctx.lane_right[:, None] - tol) & ctx.lane_ok[:, None])
+    inside = ((s.abs() <= half[:, None]) & (lat <= left[:, None] + tol)
+              & (lat >= -right[:, None] - tol) & ok[:, None])
     # judged only near the mapped lanes: the features hold the nearest lane pieces, not the whole map
-    d2 = (q**2).sum(-1)[..., None] + (ctx.lane_pts**2).sum(-1)[:, None] - 2 * torch.bmm(q, ctx.lane_pts.transpose(1, 2))
-    judged = (torch.where(ctx.lane_ok[:, None], d2, torch.full_like(d2, float("inf"))).amin(-1) <= cfg.dac_near**2)
+    d2 = (q**2).sum(-1)[..., None] + (pts**2).sum(-1)[:, None] - 2 * torch.bmm(q, pts.transpose(1, 2))
+    judged = (torch.where(ok[:, None], d2, torch.full_like(d2, float("inf"))).amin(-1) <= cfg.dac_near**2)
     return ~inside.any(-1) & judged
 
 

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from toolchain.planning.guidance import speeds
+from toolchain.planning.guidance import gauss, speeds
 from toolchain.planning.safety import (SafetyConfig, agent_conflict, agent_distances, arclength, fallback_stop,
                                        offroad_from, red_line_crossed, retime, speed_profiles)
 from toolchain.planning.scene import DT, SceneContext
@@ -119,7 +119,7 @@ def costs(traj: torch.Tensor, ctx: SceneContext, cfg: SelectionConfig, d: torch.
     d: the candidates' agent_distances when already computed."""
     xy = traj[..., :2]
     d = agent_distances(traj, ctx) if d is None else d                                   # (B, C, N, F)
-    near = torch.exp(-(d**2) / cfg.sigma_d**2).sum(2).mean(-1)
+    near = gauss(d, cfg.sigma_d).sum(2).mean(-1)
     hit = (d.flatten(2).amin(-1) < cfg.collision_radius).to(xy.dtype)
     c_col = near + cfg.collision_penalty * hit
     v = speeds(xy)
