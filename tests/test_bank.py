@@ -134,6 +134,46 @@ def test_two_torchrun_processes_equal_one_bit_for_bit(bank_dir, smoke_run, tmp_p
     assert 0 < n1 < len(a["one_shot"]["per_scenario"]["idm"])
 
 
+SEQUENTIAL_SCRIPT = """
+import json, sys
+from toolchain.dataset.features import FeatureConfig
+from toolchain.evaluation.bank import load_bank
+from toolchain.evaluation.baselines import ConstantVelocityPlanner, LogReplayPlanner
+from toolchain.evaluation.sequential import Monitor, Rule, SequentialDesign, look_points
+from toolchain.evaluation.tiers import TierSettings, run_one_shot, scene_of, shard_from_env
+
+bank = load_bank(sys.argv[1])
+shard = shard_from_env()
+design = SequentialDesign(looks=3, min_scenes=2)
+points = look_points(bank.one_shot, 4, len(bank.one_shot), design, lambda e: scene_of(bank, e))
+mon = Monitor([Rule("pdms", "deployable", "pdms", "min", -60.0)], "teacher", points, design)
+res = run_one_shot(bank, {"teacher": LogReplayPlanner(), "deployable": ConstantVelocityPlanner()}, FeatureConfig(),
+                   TierSettings(chunk=4), shard, quiet=True, monitor=mon)
+if shard.main:
+    json.dump({"rows": {n: r["rows"] for n, r in res.items()}, "stopped_at": res["stopped_at"], "looks": mon.report()["looks"]},
+              open(sys.argv[2], "w"))
+"""
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_two_processes_with_sequential_looks_equal_one(bank_dir, tmp_path):
+    """The looks gather every rank's rows and rank 0's decision stops both ranks at the same look:
+    the rows, the stopping point and the looks are those of one process."""
+    script = tmp_path / "seq.py"
+    script.write_text(SEQUENTIAL_SCRIPT)
+    r1 = subprocess.run([sys.executable, str(script), str(bank_dir), str(tmp_path / "one.json")], capture_output=True, text=True,
+                        timeout=900)
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    r2 = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+                         "--master_port", str(_port()), str(script), str(bank_dir), str(tmp_path / "two.json")],
+                        capture_output=True, text=True, timeout=900)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("one.json", "two.json"))
+    assert a == b
+    assert a["stopped_at"] < len(load_bank(bank_dir).one_shot)       # log replay vs constant velocity: resolved early
+
+
 # ---- the metrics' shortcuts are exact -----------------------------------------------------------------
 def test_agent_cut_and_vectorised_ttc_equal_the_plain_computation(bank_dir):
     from toolchain.evaluation.metrics import MetricConfig, no_collision, score_trajectory

@@ -387,7 +387,7 @@ def test_validate_refuses_a_bank_budget_or_gates_profile_it_cannot_use_before_th
     common = ["validate", "--artifact", nowhere, "--teacher", nowhere, "--data", dataset_dir, "--bank", bank, "--no-closed-loop",
               "--out", tmp_path / "v"]
     code, _, err = run(capsys, *common)
-    assert_one_line(code, err, 2, bank, "fewer than the 20 a sequential gate needs")
+    assert_one_line(code, err, 2, bank, "fewer than the 20 the sequential gates")
     code, _, err = run(capsys, *common, "--gates", "smoke", "--max-scenes", "4")
     assert_one_line(code, err, 2, "--max-scenes 4", "below one chunk")
     code, _, err = run(capsys, *common, "--gates", "nosuch")

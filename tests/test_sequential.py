@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from toolchain.evaluation.sequential import Monitor, Rule, SequentialDesign, boundaries, cluster_mean, look_points, spent
+from toolchain.evaluation.sequential import (Monitor, Rule, SequentialDesign, boundaries, cluster_mean, look_points, spent, spent_side,
+                                             two_sided)
 
 
 def test_obrien_fleming_boundaries_match_the_tabulated_lan_demets_values():
@@ -34,6 +35,23 @@ def test_boundaries_spend_what_the_spending_function_says(kind):
     assert np.allclose(got, want, atol=4 * np.sqrt(want * (1 - want) / len(inc)) + 2e-4)
 
 
+def test_asymmetric_boundaries_spend_each_side_on_its_own():
+    """Pass side O'Brien-Fleming, fail side Pocock (the gates' design): the probability of first
+    leaving above a_k (below -b_k) by look k is what that side's function spends by t_k."""
+    t = np.array([0.1, 0.25, 0.5, 0.75, 1.0])
+    a, b = map(np.asarray, two_sided(t, 0.025, 0.025, "obrien-fleming", "pocock"))
+    assert (np.diff(a) < 0).all() and b.max() - b.min() < 0.35 and a[-1] < b[-1]      # OBF falls to ~2, Pocock stays ~2.4
+    rng = np.random.default_rng(1)
+    inc = rng.standard_normal((400_000, len(t))) * np.sqrt(np.diff(np.concatenate([[0.0], t])))
+    z = np.cumsum(inc, axis=1) / np.sqrt(t)
+    out = (z >= a) | (z <= -b)
+    first = np.where(out.any(1), out.argmax(1), -1)
+    up = z[np.arange(len(z)), np.maximum(first, 0)] > 0
+    for side, want in ((up, spent_side(t, 0.025, "obrien-fleming")), (~up, spent_side(t, 0.025, "pocock"))):
+        got = np.array([((first >= 0) & (first <= k) & side).mean() for k in range(len(t))])
+        assert np.allclose(got, want, atol=4 * np.sqrt(want / len(z)) + 2e-4)
+
+
 def _simulate(delta: float, bound: float, reps: int, scenes: int, looks: int, seed: int, rows: int = 3):
     """The whole sequential gate (min bound) on simulated banks: per scene a shared difficulty, per
     row mostly no change and now and then a large swing (a collision or a lost lane flips PDMS by
@@ -41,7 +59,7 @@ def _simulate(delta: float, bound: float, reps: int, scenes: int, looks: int, se
     rng = np.random.default_rng(seed)
     design = SequentialDesign(looks=looks)
     fractions = [k / looks for k in range(1, looks + 1)]
-    c = np.asarray(boundaries(fractions))
+    a, b = map(np.asarray, two_sided(fractions, design.alpha / 2, design.alpha / 2, design.spending, design.fail_spending))
     u = rng.standard_normal((reps, scenes, 1))
     jump = rng.random((reps, scenes, rows)) < 0.06 * (1 + np.abs(u))
     v = np.where(jump, rng.normal(0.0, 30.0, (reps, scenes, rows)), rng.normal(0.0, 0.5, (reps, scenes, rows))) + 0.8 * u
@@ -57,19 +75,19 @@ def _simulate(delta: float, bound: float, reps: int, scenes: int, looks: int, se
         n = s * rows
         m = S.sum(1) / n
         se = np.sqrt(s / (s - 1) * ((S - m[:, None] * rows) ** 2).sum(1) / n**2)
-        lo, hi = m - c[k] * se, m + c[k] * se
+        lo, hi = m - a[k] * se, m + b[k] * se              # a min bound: passes on the low end, fails on the high end
         p, fl = open_ & (lo >= bound), open_ & (hi < bound)
         passed |= p
         failed |= fl
         used[open_] = k + 1
         open_ &= ~(p | fl)
     assert design.looks == looks
-    return passed.mean(), failed.mean(), used.mean()
+    return passed.mean(), failed.mean(), used.mean(), used
 
 
 def test_a_planner_exactly_at_the_bound_passes_at_most_alpha_half_of_the_time():
     reps = 4000
-    p, f, _ = _simulate(delta=-0.5, bound=-0.5, reps=reps, scenes=400, looks=8, seed=1)
+    p, f, _, _ = _simulate(delta=-0.5, bound=-0.5, reps=reps, scenes=400, looks=10, seed=1)
     se = math.sqrt(0.025 * 0.975 / reps)
     assert p <= 0.025 + 3 * se and f <= 0.025 + 3 * se      # alpha / 2 on each side, whatever the looks
     assert p <= 0.05                                          # the issue's bound, with room
@@ -102,11 +120,14 @@ def _simulate_with(seq):
     return passed.mean()
 
 
-def test_a_faithful_planner_passes_and_a_broken_one_fails_at_the_first_look():
-    p, f, looks = _simulate(delta=0.0, bound=-0.5, reps=400, scenes=1500, looks=8, seed=3)
-    assert p > 0.9 and f == 0.0
-    p, f, looks = _simulate(delta=-5.5, bound=-0.5, reps=400, scenes=1500, looks=8, seed=4)
-    assert f == 1.0 and p == 0.0 and looks == 1.0
+def test_a_faithful_planner_passes_and_a_broken_one_fails_within_a_quarter_of_the_budget():
+    """With the bank's spread (a PDMS delta of ~18 points per row, 1,500 scenes x 3 rows, a far
+    less noisy faithful planner than the default run's): 5 points below the teacher fails by the
+    second of ten looks, every time."""
+    p, f, looks, _ = _simulate(delta=0.0, bound=-0.5, reps=400, scenes=1500, looks=10, seed=3)
+    assert p > 0.85 and f == 0.0
+    p, f, looks, used = _simulate(delta=-5.0, bound=-0.5, reps=400, scenes=1500, looks=10, seed=4)
+    assert f == 1.0 and p == 0.0 and used.max() <= 2
 
 
 def test_cluster_mean_is_the_ratio_estimator_with_its_robust_error():
@@ -137,7 +158,16 @@ def test_the_monitor_stops_when_every_gate_is_resolved_and_records_its_looks():
     rows = _rows(broken, scenes)
     assert mon.look(0, {k: v[:90] for k, v in rows.items()}) is True            # both resolved at the first look
     assert mon.stopped["look"] == 1 and mon.history[0]["gates"]["pdms"]["verdict"] == "fail"
-    assert mon.history[0]["gates"]["coll"]["verdict"] == "pass"
+    assert mon.history[0]["gates"]["coll"]["verdict"] == "pass" and mon.stopped["reason"] == "every gate resolved"
+    # a resolved failure stops the tier even while another gate is open: the release verdict is known
+    mon = Monitor(rules + [Rule("ttc", "deployable", "ttc", "min", 0.0)], "teacher", pts, design)
+    rows = _rows(broken, scenes)
+    for r, v in zip(rows["deployable"], rng.standard_normal(300)):
+        r["ttc"] = v / 100
+    for r in rows["teacher"]:
+        r["ttc"] = 0.0
+    assert mon.look(0, {k: v[:90] for k, v in rows.items()}) is True
+    assert mon.history[0]["gates"]["ttc"]["verdict"] == "inconclusive" and mon.stopped["reason"].startswith("a gate failed")
     unsure = -0.5 + rng.standard_normal(300)
     mon = Monitor(rules, "teacher", pts, design)
     rows = _rows(unsure, scenes)

@@ -147,7 +147,7 @@ def _sequential(path: Path, table):
     if unknown:
         raise InputError(path, f"[sequential] has unknown keys {unknown} (known: {sorted(known)})")
     for k, v in table.items():
-        want = float if k == "alpha" else str if k == "spending" else int
+        want = float if k == "alpha" else str if k in ("spending", "fail_spending") else int
         if isinstance(v, bool) or not isinstance(v, (int, float) if want is float else want):
             raise InputError(path, f"[sequential] {k} must be {want.__name__}, got {v!r}")
     try:

@@ -314,26 +314,41 @@ STUDENT_ADE_SCENES = 512     # one-shot entries the deployable's ADE to its FP32
 
 
 def tier_budgets(bank, tiers, closed_loop_scenarios, max_scenes, chunk, gates) -> dict:
-    """Each tier's entries, budget and sequential monitor, checked before any work: a budget below
-    one chunk, or fewer scenes than the gates' design needs, is bad input."""
+    """Each tier's entries, budget and sequential monitor, checked before any work: a one-shot budget
+    below one chunk, or a bank whose tier has fewer scenes than the gates' design needs, is bad
+    input. A budget the user cut below that many scenes is looked at once, at its end (a
+    fixed-sample interval: nothing to stop early on)."""
+    from dataclasses import replace
+
     from toolchain.evaluation.sequential import Monitor, look_points, rules_for
     from toolchain.evaluation.tiers import closed_loop_entries, scene_of
 
     out = {}
     design = gates["sequential"] if gates else None
     for tier in tiers:
-        entries = bank.one_shot if tier == "one_shot" else closed_loop_entries(bank, closed_loop_scenarios)
+        every = bank.one_shot if tier == "one_shot" else bank.closed_loop
+        entries = every if tier == "one_shot" else closed_loop_entries(bank, closed_loop_scenarios)
         budget = min(max_scenes or len(entries), len(entries)) if tier == "one_shot" else len(entries)
         if max_scenes is not None and tier == "one_shot" and max_scenes < chunk:
             raise InputError(None, f"--max-scenes {max_scenes} is below one chunk ({chunk} entries): nothing could be looked at")
         rules = [r for r in rules_for(gates, tier) if r.planner == "deployable"] if gates else []
         monitor = None
         if design is not None and rules:
+            scenes = len({scene_of(bank, e) for e in every})
+            if scenes < design.min_scenes:
+                raise InputError(bank.path, f"its {tier} tier has {scenes} scenes, fewer than the {design.min_scenes} the sequential "
+                                            f"gates of {gates['path']} need (a bigger bank, or another --gates profile)")
             try:
                 points = look_points(entries, chunk, budget, design, lambda e: scene_of(bank, e))
-            except ValueError as e:
-                raise InputError(bank.path, f"{tier}: {e} (gates {gates['path']})") from None
-            monitor = Monitor(rules, "teacher", points, design)
+            except ValueError:               # a budget cut below the design's scenes: one look at its end
+                design_1 = replace(design, looks=1, min_scenes=2)
+                try:
+                    points = look_points(entries, chunk, budget, design_1, lambda e: scene_of(bank, e))
+                except ValueError:
+                    points = None
+                design = design_1 if points else design
+            monitor = Monitor(rules, "teacher", points, design) if points else None
+            design = gates["sequential"]
         out[tier] = {"entries": len(entries), "budget": budget, "monitor": monitor}
     return out
 
@@ -426,10 +441,12 @@ def _sequential_report(rep: dict, res: dict, monitor, stopped: int | None) -> No
 
     rows = {n: r["rows"] for n, r in res.items()}
     k = monitor.stopped["look"] - 1
+    gated = {(r.planner, r.key): r for r in monitor.rules}
     for planner in rep["deltas"]:
         for key in SCORES + EXTRA:
             if key in rep["deltas"][planner]:
-                rep["deltas"][planner][key] = _r(dict(monitor.stat(rows, planner, key, k), fixed_sample=rep["deltas"][planner][key]))
+                st = monitor.stat(rows, planner, key, k, gated.get((planner, key)))
+                rep["deltas"][planner][key] = _r(dict(st, fixed_sample=rep["deltas"][planner][key]))
     seq = monitor.report()
     frac = monitor.points[k]["fraction"]
     seq["resolvable_half_width_at_budget"] = {}

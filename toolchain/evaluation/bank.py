@@ -384,7 +384,8 @@ def load_bank(path: str | Path, verify: bool = True) -> Bank:
     if not isinstance(doc, dict) or doc.get("kind") != BANK_KIND:
         raise InputError(f, f"is not a benchmark bank (no kind {BANK_KIND!r}); build one with `sddt data bench`")
     if doc.get("format_version") != BANK_VERSION:
-        raise InputError(f, f"bank format {doc.get('format_version')!r} is not the supported {BANK_VERSION}")
+        raise InputError(f, f"bank format {doc.get('format_version')!r} is not the supported {BANK_VERSION}; rebuild it with "
+                            "`sddt data bench`")
     try:
         config_from(doc["config"], f)
         from toolchain.logformat.topics import STYLES

@@ -357,22 +357,32 @@ def stage_timer(cuda: bool, times: dict, cpu_times: dict | None = None):
 
 
 # The reference workload's median on the machine the host-latency bound was set on (this
-# repository's 2-core x86_64 VM, torch 2.13.0+cpu, one thread; `sddt validate` reports the value it
-# measures beside it): host latencies are scaled by REFERENCE_NOMINAL_MS / the measured median, so a
-# bound set in milliseconds on that machine holds on a faster or slower one.
-REFERENCE_NOMINAL_MS = 1.0
+# repository's 2-core x86_64 VM, torch 2.13.0+cpu, one thread, nothing else running: `reference_ms(101)`
+# gave 0.7889, 0.7884, 0.7886 ms in three processes; `sddt validate` reports the value it measures
+# beside it): host latencies are scaled by REFERENCE_NOMINAL_MS / the measured median, so a bound
+# set in milliseconds on that machine holds on a faster or slower one.
+REFERENCE_NOMINAL_MS = 0.789
 
 
 def reference_workload():
     """A fixed single-thread workload of the planning call's kinds of work: a 256 x 256 GEMM, a
-    (4096, 64) x (64, 64) product and a pointwise exp over its result."""
+    (4096, 64) x (64, 64) product, a batched (64 x 16 x 64) x (64 x 64) product and a pointwise exp
+    over 200,000 values, every result written into a buffer allocated once (a fresh allocation per
+    call would time the allocator: glibc's mmap threshold moves with the process's history, which
+    made an allocating version of this workload twice as slow in one process as in another)."""
     g = torch.Generator().manual_seed(0)
     a = torch.randn(256, 256, generator=g)
     x = torch.randn(4096, 64, generator=g)
     w = torch.randn(64, 64, generator=g) / 8
+    b1, b2 = torch.randn(64, 16, 64, generator=g), torch.randn(64, 64, 64, generator=g)
+    v = -torch.randn(200_000, generator=g).abs()
+    out = (torch.empty(256, 256), torch.empty(4096, 64), torch.empty(64, 16, 64), torch.empty(200_000))
 
     def run():
-        return float((a @ a).sum() + torch.exp(-(x @ w).abs()).sum())
+        torch.matmul(a, a, out=out[0])
+        torch.matmul(x, w, out=out[1])
+        torch.bmm(b1, b2, out=out[2])
+        torch.exp(v, out=out[3])
 
     return run
 
