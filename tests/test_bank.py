@@ -149,8 +149,10 @@ points = look_points(bank.one_shot, 4, len(bank.one_shot), design, lambda e: sce
 mon = Monitor([Rule("pdms", "deployable", "pdms", "min", -60.0)], "teacher", points, design)
 res = run_one_shot(bank, {"teacher": LogReplayPlanner(), "deployable": ConstantVelocityPlanner()}, FeatureConfig(),
                    TierSettings(chunk=4), shard, quiet=True, monitor=mon)
+shard.close()
 if shard.main:
-    json.dump({"rows": {n: r["rows"] for n, r in res.items()}, "stopped_at": res["stopped_at"], "looks": mon.report()["looks"]},
+    json.dump({"rows": {n: res[n]["rows"] for n in ("teacher", "deployable", "idm")}, "stopped_at": res["stopped_at"],
+               "looks": mon.report()["looks"]},
               open(sys.argv[2], "w"))
 """
 

@@ -27,7 +27,7 @@ REPORT = {
     "kind": "sdd-validate-report",
     "artifact": {"ddim_steps": 15, "weights_bytes": 500_000, "size_ratio": 3.4},
     "latency": {"target": {"total_ms": 20.0, "stages": {s: {"ms": 2.0} for s in ("input", "encoder", "denoise", "selection")}},
-                "host": {"deployable": {"total": {"p50": 12.0}}}},
+                "host": {"deployable": {"total": {"p50": 12.0}}, "deployable_compiled": {"total_scaled": {"p50": 14.0}}}},
     "fidelity": {"open_loop": {"ade_m": {"median": 0.5}, "fde_m": {"median": 1.2}, "ade_to_student_m": {"median": 0.05}},
                  "one_shot": {"deltas": {"deployable": {"pdms": _iv(-0.1, 0.3), "collision_rate": _iv(0.0, 0.4)}},
                               "planners": {"deployable": {"pdms": _iv(80.0, 1.0)}}},
@@ -255,7 +255,7 @@ def test_outputs_that_would_replace_inputs_are_refused(tmp_path, capsys, case):
 def test_a_good_report_passes_the_default_gates_and_a_real_failure_is_exit_1(tmp_path, capsys):
     rep = put(tmp_path / "r.json", REPORT)
     code, out, err = run(capsys, "gate", "--report", rep, "--out", tmp_path / "g")
-    assert code == 0 and "PASS (14 of 14)" in out, (out, err)
+    assert code == 0 and "PASS (15 of 15)" in out, (out, err)
     code, _, _ = run(capsys, "gate", "--report", rep, "--write-baseline", tmp_path / "base.json")
     assert code == 0 and json.loads((tmp_path / "base.json").read_text()) == REPORT
     slow = put(tmp_path / "slow.json", report_with(latency__target__total_ms=100.0, fidelity__style_ordering_holds=False))

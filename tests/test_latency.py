@@ -244,10 +244,14 @@ def test_the_default_gates_file_parses():
     assert {"latency.total", "latency.denoise", "fidelity.one_shot_pdms_delta", "fidelity.closed_loop_pdms_delta",
             "fidelity.collision_rate_delta", "fidelity.ade_to_student", "fidelity.style_ordering", "artifact.weights_bytes"} <= names
     assert any(x["metric"] == "latency.target.total_ms" and x["max"] == 93.0 for x in g["gate"])
-    # the release bounds (issue 18): not loosened to what today's model reaches
-    bound = {x["name"]: x.get("min", x.get("max")) for x in g["gate"]}
-    assert bound["fidelity.one_shot_pdms_delta"] == -0.5 and bound["fidelity.closed_loop_pdms_delta"] == -1.0
-    assert bound["fidelity.collision_rate_delta"] == 1.0 and bound["fidelity.ade_to_student"] == 0.1
+    # the release bounds, not loosened to what today's model reaches: one-shot -0.5 / +1 point in every
+    # profile; the closed loop -3 / +3 in the default profile (what its budget can resolve), -1 / +1 in release
+    for profile, closed in (("default", (-3.0, 3.0)), ("release", (-1.0, 1.0))):
+        bound = {x["name"]: x.get("min", x.get("max")) for x in load_gates(profile)["gate"]}
+        assert bound["fidelity.one_shot_pdms_delta"] == -0.5 and bound["fidelity.one_shot_collision_rate_delta"] == 1.0
+        assert (bound["fidelity.closed_loop_pdms_delta"], bound["fidelity.collision_rate_delta"]) == closed
+        assert bound["fidelity.ade_to_student"] == 0.1 and bound["latency.host_compiled_p50"] == 30.0
+        assert load_gates(profile)["sequential"].alpha == 0.05
 
 
 HOST_TOML = GPU_TOML.replace('device = "gpu"', 'device = "cpu"').replace(

@@ -649,6 +649,7 @@ def _evaluate_bank(args, planners: dict, note: str) -> int:
     shard = shard_from_env()
     rep = evaluate_bank(bank, planners, fcfg, tiers, settings, reference=args.reference, shard=shard, quiet=args.quiet,
                         shard_dir=None if args.out is None else args.out / "shards")
+    shard.close()
     if not shard.main:
         return EXIT_OK
     rep["note"] = note

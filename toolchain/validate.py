@@ -257,6 +257,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         fidelity.update(_tiers(bk, teacher, teacher_path, dplanner, f"{manifest['manifest_sha256']}-{engine}", student_path, schedule,
                                pcfg, manifest, tiers, budgets, chunk, closed_loop_scenarios, seed, shard, quiet, out, figures))
         fidelity["gates_profile"] = gates_doc["profile"]
+        shard.close()                                  # the tiers were the last collectives
         if not shard.main:
             return None
     tplans = plan_scenes(teacher, schedule, pcfg, val, idx, 16, seed)

@@ -72,6 +72,16 @@ class Shard:
     def owns(self, chunk: int) -> bool:
         return chunk % self.world == self.rank
 
+    def close(self) -> None:
+        """This rank's last collective is done: shut its process group down here rather than at
+        interpreter exit (a rank that leaves while gloo's threads still run aborts with
+        "terminate called without an active exception"), while rank 0 may still be working."""
+        if self.world > 1:
+            import torch.distributed as dist
+
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
     def gather(self, obj):
         """Every rank's `obj`, in rank order (a list of one without torchrun)."""
         if self.world == 1:

@@ -369,6 +369,18 @@ class BenchStage(Stage):
         return {"digest": doc["digest"], "one_shot": len(doc["one_shot"]), "closed_loop": len(doc["closed_loop"])}
 
 
+def stopping_rules(gates: dict) -> dict:
+    """What of a gates file the validate stage's results depend on: the sequential design and the
+    fidelity gates the tiers stop on (another bound elsewhere in the file reruns only the gate stage)."""
+    from dataclasses import asdict
+
+    from toolchain.evaluation.sequential import rules_for
+
+    design = gates["sequential"]
+    return {"design": None if design is None else design.to_dict(),
+            "rules": {t: [asdict(r) for r in rules_for(gates, t)] for t in ("one_shot", "closed_loop")} if design else {}}
+
+
 class ValidateStage(Stage):
     name = "validate"
 
@@ -395,7 +407,7 @@ class ValidateStage(Stage):
 
         load_profile(self.cfg.profile)       # an unknown target is bad input before anything is removed
         gates = load_gates(self.gates())     # so is an unknown gates profile; the tiers stop on its gates
-        return dict(key_dict(self.cfg), host_profile_sha256=sha256_file(self.host_profile()), gates_sha256=sha256_file(gates["path"]))
+        return dict(key_dict(self.cfg), host_profile_sha256=sha256_file(self.host_profile()), stopping=stopping_rules(gates))
 
     def gates(self) -> str | None:
         return self.run.cfg.gate.gates or None
