@@ -416,3 +416,37 @@ def test_a_leader_braking_to_a_stop_is_predicted_to_stop():
         assert stop[0, -1, 0] <= 33.0 - 2.4 - 2.4 - 2.0 + 1e-3
     with pytest.raises(ValueError, match="prediction"):
         SafetyConfig(prediction="psychic")
+
+
+def test_gauss_is_exp_wherever_exp_is_a_normal_float_and_zero_below():
+    """The subnormal-free Gaussian: bit for bit torch.exp(-d^2 / sigma^2) above exp(-87) = 1.6e-38,
+    exactly 0 from there down (subnormals included), for inf (invalid agents) and for a sweep of
+    distances across the cut."""
+    from toolchain.planning.guidance import EXP_CUT, gauss
+
+    d = torch.cat([torch.linspace(0, 40, 40_001), torch.tensor([float("inf"), 2.5 * 87 ** 0.5])])
+    want = torch.exp(-(d**2) / 2.5**2)
+    got = gauss(d, 2.5)
+    normal = (d**2 / 2.5**2) < EXP_CUT
+    assert torch.equal(got[normal], want[normal])
+    assert (got[~normal] == 0).all() and (want[~normal] <= 1.7e-38).all() and (want[~normal] < 1.2e-38).any()
+
+
+def test_the_off_road_check_in_blocks_equals_the_whole_batch():
+    """Eagerly the off-road check runs a few scenes at a time (cache-sized pair tensors): the same
+    booleans, bit for bit, as one pass over the whole batch."""
+    from toolchain.planning import safety
+
+    g = torch.Generator().manual_seed(0)
+    B, Q, L = 9, 1856, 640
+    u = torch.nn.functional.normalize(torch.randn(B, L, 2, generator=g), dim=-1)
+    ctx = SceneContext(**{**{k: None for k in SceneContext.__dataclass_fields__},
+                          "lane_dir": u, "lane_pts": 40 * torch.rand(B, L, 2, generator=g) - 20,
+                          "lane_half": 1 + torch.rand(B, L, generator=g), "lane_left": 1.5 + torch.rand(B, L, generator=g),
+                          "lane_right": 1.5 + torch.rand(B, L, generator=g), "lane_ok": torch.rand(B, L, generator=g) > 0.2})
+    q = 50 * torch.rand(B, Q, 2, generator=g) - 25
+    cfg = SafetyConfig()
+    whole = safety._offroad_points(q, ctx.lane_dir, ctx.lane_pts, ctx.lane_half, ctx.lane_left, ctx.lane_right, ctx.lane_ok, cfg)
+    assert B * Q * L > safety.OFFROAD_BLOCK                     # the blocked path runs
+    got = safety.offroad_points(q, ctx, cfg)
+    assert torch.equal(got, whole) and whole.any() and not whole.all()

@@ -116,12 +116,12 @@ def agent_distances(x: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
     return torch.where(ctx.agents_valid[..., None], d, torch.full_like(d, float("inf")))
 
 
-EXP_CUT = 87.0   # exp(-q) for q beyond this is below float32's smallest normal number (1.2e-38)
+EXP_CUT = 87.0   # exp(-87) = 1.6e-38, just above float32's smallest normal number (1.2e-38)
 
 
 def gauss(d: torch.Tensor, sigma: float) -> torch.Tensor:
-    """exp(-d^2 / sigma^2), exactly 0 where it would be below 1.2e-38 (d > 9.3 sigma, and d = inf).
-    The same values as torch.exp wherever the result is a normal float; the cut keeps exp out of
+    """exp(-d^2 / sigma^2), exactly 0 from exp(-87) = 1.6e-38 down (d >= 9.3 sigma, and d = inf). The
+    same values as torch.exp above that; the cut keeps exp out of
     the subnormal and underflow range, where its kernels take a slow path (on this CPU 12x the time
     per element for subnormal results, 4x for underflow to 0: most waypoint-agent pairs are far
     apart) and where the products that follow are slow too."""
