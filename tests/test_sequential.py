@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from toolchain.evaluation.sequential import (Monitor, Rule, SequentialDesign, boundaries, cluster_mean, look_points, spent, spent_side,
-                                             two_sided)
+from toolchain.evaluation.sequential import (Monitor, Rule, SequentialDesign, boundaries, cluster_mean, look_points, simulate, spent,
+                                             spent_side, two_sided)
 
 
 def test_obrien_fleming_boundaries_match_the_tabulated_lan_demets_values():
@@ -53,36 +53,8 @@ def test_asymmetric_boundaries_spend_each_side_on_its_own():
 
 
 def _simulate(delta: float, bound: float, reps: int, scenes: int, looks: int, seed: int, rows: int = 3):
-    """The whole sequential gate (min bound) on simulated banks: per scene a shared difficulty, per
-    row mostly no change and now and then a large swing (a collision or a lost lane flips PDMS by
-    tens of points), the mean shifted to `delta`. Returns (pass rate, fail rate, mean looks)."""
-    rng = np.random.default_rng(seed)
-    design = SequentialDesign(looks=looks)
-    fractions = [k / looks for k in range(1, looks + 1)]
-    a, b = map(np.asarray, two_sided(fractions, design.alpha / 2, design.alpha / 2, design.spending, design.fail_spending))
-    u = rng.standard_normal((reps, scenes, 1))
-    jump = rng.random((reps, scenes, rows)) < 0.06 * (1 + np.abs(u))
-    v = np.where(jump, rng.normal(0.0, 30.0, (reps, scenes, rows)), rng.normal(0.0, 0.5, (reps, scenes, rows))) + 0.8 * u
-    v = v + delta                                                           # symmetric swings: the true mean is `delta`
-    sums = v.sum(-1)                                                        # (reps, scenes): cluster sums
-    passed = np.zeros(reps, bool)
-    failed = np.zeros(reps, bool)
-    open_ = np.ones(reps, bool)
-    used = np.zeros(reps)
-    for k, f in enumerate(fractions):
-        s = int(round(f * scenes))
-        S = sums[:, :s]
-        n = s * rows
-        m = S.sum(1) / n
-        se = np.sqrt(s / (s - 1) * ((S - m[:, None] * rows) ** 2).sum(1) / n**2)
-        lo, hi = m - a[k] * se, m + b[k] * se              # a min bound: passes on the low end, fails on the high end
-        p, fl = open_ & (lo >= bound), open_ & (hi < bound)
-        passed |= p
-        failed |= fl
-        used[open_] = k + 1
-        open_ &= ~(p | fl)
-    assert design.looks == looks
-    return passed.mean(), failed.mean(), used.mean(), used
+    r = simulate(SequentialDesign(looks=looks), delta, bound, reps, scenes, seed, rows)
+    return r["pass_rate"], r["fail_rate"], r["mean_looks"], r["looks_used"]
 
 
 def test_a_planner_exactly_at_the_bound_passes_at_most_alpha_half_of_the_time():

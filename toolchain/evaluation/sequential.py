@@ -281,3 +281,32 @@ class Monitor:
         return {"design": self.design.to_dict(), "method": "group-sequential, alpha spending, repeated confidence intervals",
                 "planned": [dict(p, boundary=round(c, 4), fail_boundary=round(cf, 4)) for p, c, cf in zip(self.points, self.c, self.c_fail)],
                 "looks": self.history, "stopped": self.stopped}
+
+
+def simulate(design: SequentialDesign, delta: float, bound: float, reps: int, scenes: int, seed: int = 0, rows: int = 3) -> dict:
+    """The whole sequential gate (a min bound, equal looks) on `reps` simulated banks of `scenes`
+    scenes x `rows` rows, with the bank's kind of deltas: per scene a shared difficulty, per row
+    mostly a small change and now and then a large swing (a collision or a lost lane moves PDMS by
+    tens of points), symmetric, so the true mean is `delta`. Returns the pass and fail rates, the
+    mean number of looks taken and each replication's looks."""
+    rng = np.random.default_rng(seed)
+    fractions = [k / design.looks for k in range(1, design.looks + 1)]
+    a, b = map(np.asarray, two_sided(fractions, design.alpha / 2, design.alpha / 2, design.spending, design.fail_spending))
+    u = rng.standard_normal((reps, scenes, 1))
+    jump = rng.random((reps, scenes, rows)) < 0.06 * (1 + np.abs(u))
+    v = np.where(jump, rng.normal(0.0, 30.0, (reps, scenes, rows)), rng.normal(0.0, 0.5, (reps, scenes, rows))) + 0.8 * u + delta
+    sums = v.sum(-1)                                                        # (reps, scenes): cluster sums
+    passed, failed = np.zeros(reps, bool), np.zeros(reps, bool)
+    open_, used = np.ones(reps, bool), np.zeros(reps)
+    for k, f in enumerate(fractions):
+        s = int(round(f * scenes))
+        S, n = sums[:, :s], s * rows
+        m = S.sum(1) / n
+        se = np.sqrt(s / (s - 1) * ((S - m[:, None] * rows) ** 2).sum(1) / n**2)
+        lo, hi = m - a[k] * se, m + b[k] * se              # a min bound passes on the low end, fails on the high end
+        p, fl = open_ & (lo >= bound), open_ & (hi < bound)
+        passed |= p
+        failed |= fl
+        used[open_] = k + 1
+        open_ &= ~(p | fl)
+    return {"pass_rate": float(passed.mean()), "fail_rate": float(failed.mean()), "mean_looks": float(used.mean()), "looks_used": used}
