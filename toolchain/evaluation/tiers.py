@@ -306,10 +306,7 @@ def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettin
             if monitor is not None and _look(shard, monitor, k, local, hi, on_look):
                 done = hi
                 break
-    out = _merge(shard, local, seconds, done, F, shard_dir, "one_shot")
-    if monitor is not None:
-        out["stopped_at"] = done
-    return out
+    return _merged(shard, local, seconds, done, F, shard_dir, "one_shot", monitor)
 
 
 def one_shot_plans(bank, planner, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(), quiet: bool = False,
@@ -423,12 +420,18 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
             if monitor is not None and _look(shard, monitor, k, local, hi, on_look):
                 done = hi
                 break
-    out = _merge(shard, local, seconds, done, None, shard_dir, "closed_loop")
-    if monitor is not None:
-        out["stopped_at"] = done
+    out = _merged(shard, local, seconds, done, None, shard_dir, "closed_loop", monitor)
     if worst_of:
         cands = [w for w in shard.gather(worst) if w is not None]
         out["worst"] = min(cands, key=lambda w: (w["drop"], w["index"])) if cands else None
+    return out
+
+
+def _merged(shard: Shard, local: dict, seconds: dict, done: int, F: int | None, shard_dir: Path | None, tier: str, monitor) -> dict:
+    """_merge of the first `done` entries, with "stopped_at" where a monitor looked."""
+    out = _merge(shard, local, seconds, done, F, shard_dir, tier)
+    if monitor is not None:
+        out["stopped_at"] = done
     return out
 
 
