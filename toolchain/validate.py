@@ -339,17 +339,13 @@ def tier_budgets(bank, tiers, closed_loop_scenarios, max_scenes, chunk, gates) -
             if scenes < design.min_scenes:
                 raise InputError(bank.path, f"its {tier} tier has {scenes} scenes, fewer than the {design.min_scenes} the sequential "
                                             f"gates of {gates['path']} need (a bigger bank, or another --gates profile)")
-            try:
-                points = look_points(entries, chunk, budget, design, lambda e: scene_of(bank, e))
-            except ValueError:               # a budget cut below the design's scenes: one look at its end
-                design_1 = replace(design, looks=1, min_scenes=2)
+            # a budget cut below the design's scenes is looked at once, at its end
+            for d in (design, replace(design, looks=1, min_scenes=2)):
                 try:
-                    points = look_points(entries, chunk, budget, design_1, lambda e: scene_of(bank, e))
+                    monitor = Monitor(rules, "teacher", look_points(entries, chunk, budget, d, lambda e: scene_of(bank, e)), d)
+                    break
                 except ValueError:
-                    points = None
-                design = design_1 if points else design
-            monitor = Monitor(rules, "teacher", points, design) if points else None
-            design = gates["sequential"]
+                    continue
         out[tier] = {"entries": len(entries), "budget": budget, "monitor": monitor}
     return out
 
