@@ -396,11 +396,10 @@ def _tiers(bank, teacher, teacher_path, dplanner, deploy_digest, student_path, s
         else:
             res = run_closed_loop_tier(bank, planners, fcfg, settings, shard, worst_of=("teacher", "deployable"), **common)
         worst = res.pop("worst", None)
-        stopped = res.pop("stopped_at", None)
+        res.pop("stopped_at", None)
         if not shard.main:
             continue
-        checkpoint({n: {i: (r, None if "plans" not in res[n] else res[n]["plans"][i]) for i, r in enumerate(res[n]["rows"])}
-                    for n in keys})
+        checkpoint({n: known_rows(res[n]) for n in keys})         # (a tier without looks: its only checkpoint)
         for n in keys:
             res[n]["cached"] = len(known.get(n, {})) >= len(res[n]["rows"])
         res = {"teacher": res["teacher"], "deployable": res["deployable"], "idm": res["idm"]}
@@ -408,7 +407,7 @@ def _tiers(bank, teacher, teacher_path, dplanner, deploy_digest, student_path, s
         rep["cache"] = {n: {"key": k, "rows_cached_before": len(known.get(n, {}))} for n, k in keys.items()}
         rep["budget"] = {"entries": b["entries"], "budget": b["budget"], "evaluated": len(res["teacher"]["rows"])}
         if b["monitor"] is not None:
-            _sequential_report(rep, res, b["monitor"], stopped)
+            _sequential_report(rep, res, b["monitor"])
         outp[tier] = rep
         res_all[tier] = res
         if tier == "closed_loop" and worst is not None:
@@ -429,7 +428,7 @@ def _tiers(bank, teacher, teacher_path, dplanner, deploy_digest, student_path, s
     return outp
 
 
-def _sequential_report(rep: dict, res: dict, monitor, stopped: int | None) -> None:
+def _sequential_report(rep: dict, res: dict, monitor) -> None:
     """The tier's overall deltas as the repeated intervals of the look it stopped at (what the gates
     read), the looks, and what each gate could resolve at the full budget."""
     import math
@@ -448,8 +447,7 @@ def _sequential_report(rep: dict, res: dict, monitor, stopped: int | None) -> No
     frac = monitor.points[k]["fraction"]
     seq["resolvable_half_width_at_budget"] = {}
     for r in monitor.rules:
-        st = monitor.stat(rows, r.planner, r.key, k)
-        se = st.get("se")
+        se = rep["deltas"][r.planner].get(r.key, {}).get("se")
         seq["resolvable_half_width_at_budget"][r.name] = None if se is None or not math.isfinite(se) else \
             round(monitor.c[-1] * se * math.sqrt(frac), 4)
     rep["sequential"] = seq

@@ -237,14 +237,10 @@ def bank_specs(cfg: BankConfig) -> list:
     the style that drives scene k's closed-loop window (STYLES[k % 3], k < closed_loop), extended to
     the window's length. Scene kinds are drawn as the synthetic data draws them."""
     from toolchain.logformat.topics import STYLES
-    from toolchain.synth.config import SCENE_KINDS, LogSpec, SynthConfig
+    from toolchain.synth.config import LogSpec, scene_kinds
 
-    rng = np.random.default_rng([cfg.seed, 7])
-    w = np.asarray(SynthConfig().scene_weights, dtype=np.float64)
-    w = w / w.sum()
     specs = []
-    for k in range(cfg.scenes):
-        kind = SCENE_KINDS[int(rng.choice(len(SCENE_KINDS), p=w))]
+    for k, kind in enumerate(scene_kinds(cfg.seed, cfg.scenes)):
         for j, style in enumerate(STYLES):
             long = k < cfg.closed_loop and j == k % 3
             frames = cfg.closed_loop_frames if long else cfg.one_shot_frames

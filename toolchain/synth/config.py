@@ -119,17 +119,24 @@ class LogSpec:
             self.name = f"log_{self.index:04d}_{self.kind}_{self.style}.mcap"
 
 
-def plan_logs(cfg: SynthConfig) -> list[LogSpec]:
-    rng = np.random.default_rng([cfg.seed, 7])
-    w = np.asarray(cfg.scene_weights, dtype=np.float64)
+def scene_kinds(seed: int, scenes: int, weights=SynthConfig.scene_weights) -> list[str]:
+    """The kinds of paired-style scenes 0..scenes-1 drawn from `seed` (what plan_logs draws)."""
+    rng = np.random.default_rng([seed, 7])
+    w = np.asarray(weights, dtype=np.float64)
     w = w / w.sum()
+    return [SCENE_KINDS[int(rng.choice(len(SCENE_KINDS), p=w))] for _ in range(scenes)]
+
+
+def plan_logs(cfg: SynthConfig) -> list[LogSpec]:
     specs = []
     if cfg.paired_styles:
-        for k in range(cfg.num_logs // 3):
-            kind = SCENE_KINDS[int(rng.choice(len(SCENE_KINDS), p=w))]
+        for k, kind in enumerate(scene_kinds(cfg.seed, cfg.num_logs // 3, cfg.scene_weights)):
             for j, style in enumerate(STYLES):
                 specs.append(LogSpec(3 * k + j, k, kind, style))
     else:
+        rng = np.random.default_rng([cfg.seed, 7])
+        w = np.asarray(cfg.scene_weights, dtype=np.float64)
+        w = w / w.sum()
         for k in range(cfg.num_logs):
             kind = SCENE_KINDS[int(rng.choice(len(SCENE_KINDS), p=w))]
             specs.append(LogSpec(k, k, kind, STYLES[int(rng.integers(3))]))
