@@ -227,6 +227,12 @@ def test_resume_is_bit_for_bit(dataset_dir, smoke_run, tmp_path):
     assert s["resumed_from"] == 15
     a, b = load_tensors(out / "model", "model"), load_tensors(run2 / "model", "model")
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # killed after the final checkpoint but before OUT/model: the resumed run writes the model, trains nothing
+    shutil.rmtree(run2 / "model")
+    s = train(dataset_dir, run2, m, t, resume=True, quiet=True)
+    assert s["resumed_from"] == 30
+    b = load_tensors(run2 / "model", "model")
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_checkpoint_refuses_tampering_and_mismatch(smoke_run, tmp_path):

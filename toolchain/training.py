@@ -230,6 +230,9 @@ def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable
             bar.update(1, loss=float(loss.detach()), val=last_val, samples_per_s=round((done - start) * cfg.batch_size / elapsed, 1))
             if done % cfg.ckpt_every == 0 or done == cfg.steps:
                 checkpoint(done, final=done == cfg.steps)
+    if start >= cfg.steps and dist_info.main and not (out / "model" / "checkpoint.json").is_file():
+        # resumed from the final checkpoint of a run stopped before it wrote OUT/model
+        save_checkpoint(out / "model", dict(meta, step=start, history=history), {"model": ema})
     wall = time.perf_counter() - t_start
     summary = {"out": str(out), "steps": cfg.steps, "resumed_from": start, "wall_s": round(wall, 1),
                "samples_per_s": round((cfg.steps - start) * cfg.batch_size / max(wall, 1e-9), 1),
