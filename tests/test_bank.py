@@ -96,6 +96,61 @@ def test_one_shot_tier_is_deterministic_and_paired(bank_dir):
     assert set(rep["deltas"]["replay"]["by_kind"]) == set(rep["composition"]["by_kind"])
 
 
+class _Killed(Exception):
+    pass
+
+
+class _CountingCV(ConstantVelocityPlanner):
+    """Constant velocity that counts its calls and dies (as a killed process would) at call `die_at`."""
+
+    def __init__(self, die_at=None):
+        self.calls, self.die_at = 0, die_at
+
+    def plan(self, batch, style=None, seed: int = 0):
+        self.calls += 1
+        if self.calls == self.die_at:
+            raise _Killed
+        return super().plan(batch, style, seed)
+
+
+@pytest.mark.parametrize("tier", ["one_shot", "closed_loop"])
+def test_a_killed_tier_resumes_from_its_last_completed_chunk(bank_dir, tmp_path, monkeypatch, tier):
+    """Every completed chunk's rows are stored as the chunk ends (`on_chunk`, `store_chunk`): a run
+    killed in its third chunk leaves two, the next plans only the chunks after them and ends with
+    the rows an uninterrupted run gets; a checkpoint of the prefix removes the chunk files it covers."""
+    from toolchain.dataset.features import FeatureConfig
+    from toolchain.evaluation.tiers import cache_path, known_rows, load_cached, prefix_result, store_cached, store_chunk
+
+    monkeypatch.setenv("SDDT_CACHE", str(tmp_path / "cache"))
+    bank = load_bank(bank_dir)
+    fcfg = FeatureConfig()
+    chunk = 2 if tier == "one_shot" else 1
+    run = run_one_shot if tier == "one_shot" else run_closed_loop_tier
+    settings = TierSettings(chunk=chunk)
+    n = len(bank.one_shot if tier == "one_shot" else bank.closed_loop)
+    per_chunk = 1 if tier == "one_shot" else bank.closed_loop[0]["steps"]     # a closed-loop window: a call per tick
+    assert tier == "one_shot" or {e["steps"] for e in bank.closed_loop} == {per_chunk}
+    whole = run(bank, {"cv": _CountingCV()}, fcfg, settings, quiet=True)["cv"]["rows"]
+    key = f"test-{tier}"
+
+    def on_chunk(name, got):
+        if name == "cv":
+            store_chunk(key, got)
+
+    with pytest.raises(_Killed):
+        run(bank, {"cv": _CountingCV(die_at=2 * per_chunk + 1)}, fcfg, settings, quiet=True, on_chunk=on_chunk)
+    known = {"cv": known_rows(load_cached(key))}
+    assert sorted(known["cv"]) == list(range(2 * chunk))
+    again = _CountingCV()
+    res = run(bank, {"cv": again}, fcfg, settings, quiet=True, known=known, on_chunk=on_chunk)
+    assert res["cv"]["rows"] == whole and again.calls == (-(-n // chunk) - 2) * per_chunk
+    if tier == "one_shot":
+        got = known_rows(load_cached(key))
+        assert np.array_equal(np.stack([got[i][1] for i in range(n)]), res["cv"]["plans"])
+    store_cached(key, prefix_result(known_rows(load_cached(key))))
+    assert not list((cache_path(key) / "chunks").glob("*.json")) and len(load_cached(key)["rows"]) == n
+
+
 def test_closed_loop_tier_scores_every_window(bank_dir):
     from toolchain.dataset.features import FeatureConfig
 

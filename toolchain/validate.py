@@ -356,14 +356,14 @@ def _tiers(bank, teacher, teacher_path, dplanner, deploy_digest, student_path, s
     plans, for the ADE to it): the fidelity report's `one_shot`, `closed_loop` and
     `open_loop.ade_to_student_m`. Each tier runs to its budget or, with a sequential monitor, until
     its gates are resolved. Both planners' rows are cached by their digests, the bank and the
-    settings (~/.cache/sddt/eval), checkpointed at every look: a later run, or a killed one run
-    again, plans only what is not there yet."""
+    settings (~/.cache/sddt/eval), checkpointed at every look and every chunk (each rank its own): a
+    later run, or a killed one run again, plans only what is not there yet."""
     from teacher.train import load_model
     from toolchain.dataset.features import FeatureConfig
     from toolchain.evaluation.bank_eval import report_tier
     from toolchain.evaluation.baselines import IDMPlanner, SDDPlannerAdapter
     from toolchain.evaluation.tiers import (TierSettings, cache_key, known_rows, load_cached, one_shot_plans, plan_ade, prefix_result,
-                                            run_closed_loop_tier, run_one_shot, store_cached)
+                                            run_closed_loop_tier, run_one_shot, store_cached, store_chunk)
     from toolchain.planning.planner import Planner
 
     fcfg = FeatureConfig(**manifest["features"])
@@ -390,7 +390,11 @@ def _tiers(bank, teacher, teacher_path, dplanner, deploy_digest, student_path, s
 
         planners = {"teacher": SDDPlannerAdapter(Planner(teacher, schedule, pcfg)), "deployable": SDDPlannerAdapter(dplanner),
                     "idm": IDMPlanner()}
-        common = dict(quiet=quiet, monitor=b["monitor"], known=known, on_look=checkpoint)
+        def chunk_done(name, got, keys=keys):
+            if name in keys:
+                store_chunk(keys[name], got)
+
+        common = dict(quiet=quiet, monitor=b["monitor"], known=known, on_look=checkpoint, on_chunk=chunk_done)
         if tier == "one_shot":
             res = run_one_shot(bank, planners, fcfg, settings, shard, budget=b["budget"], **common)
         else:

@@ -241,14 +241,16 @@ def _known_chunk(known: dict | None, name: str, idx: list[int]) -> dict | None:
 
 def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
                  metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "one-shot", shard_dir: Path | None = None,
-                 budget: int | None = None, monitor=None, known: dict | None = None, on_look=None) -> dict:
+                 budget: int | None = None, monitor=None, known: dict | None = None, on_look=None, on_chunk=None) -> dict:
     """{planner: {"rows": [row per entry, bank order], "plans": (S, F, 2) float32 ego frame}} merged over
     the shards. `planners` must hold "idm" (the EP reference); it is scored like the others.
     `budget`: the first N entries (all by default); `monitor` (sequential.Monitor): looks after its
     planned blocks and stops when it says so (the result then covers the entries up to that look,
     and carries "stopped_at"); `known`: {planner: {entry index: (row, plan)}} rows already computed
     (a cache, a resumed run), used instead of planning a chunk they cover; `on_look`: called on rank 0
-    at each look with every row so far ({planner: {index: (row, plan)}}), to checkpoint them."""
+    at each look with every row so far ({planner: {index: (row, plan)}}), to checkpoint them;
+    `on_chunk(planner, {index: (row, plan)})`: called on the rank that planned a chunk, once per
+    planner, as soon as its rows are there (a finer checkpoint, with no collective)."""
     from toolchain.evaluation.baselines import IDMPlanner
 
     entries = bank.one_shot
@@ -302,6 +304,8 @@ def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettin
                         row["speed"] = float(style_statistics(traj, agents, log.ego_size)["speed"])
                         local[name][i] = (row, plans[j, :, :2].astype(np.float32))
                     seconds[name] += time.perf_counter() - t0
+                    if on_chunk is not None:
+                        on_chunk(name, {i: local[name][i] for i in idx})
                 bar.update(len(idx))
             if monitor is not None and _look(shard, monitor, k, local, hi, on_look):
                 done = hi
@@ -355,14 +359,15 @@ def closed_loop_entries(bank, n: int | None) -> list[dict]:
 
 def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettings, shard: Shard = Shard(),
                          metric_cfg: MetricConfig = MetricConfig(), quiet: bool = False, label: str = "closed-loop", shard_dir: Path | None = None,
-                         worst_of: tuple[str, str] | None = None, monitor=None, known: dict | None = None, on_look=None) -> dict:
+                         worst_of: tuple[str, str] | None = None, monitor=None, known: dict | None = None, on_look=None,
+                         on_chunk=None) -> dict:
     """{planner: {"rows": [...]}} over the bank's closed-loop windows (the first
     `settings.closed_loop_scenarios`), merged over the shards; EP against the better of the expert's
     and the IDM baseline's progress. `worst_of` (reference, planner): also keep the two rollouts of
     the scenario where the planner's PDMS falls farthest below the reference's, as
     result["worst"] = {"drop", "rollouts": {name: Rollout}, "rows": {name: row}} (for a figure).
-    `monitor` and `known`: as in run_one_shot (a window whose reference rows are known is not
-    driven again, and then has no rollout for the figure)."""
+    `monitor`, `known`, `on_look` and `on_chunk`: as in run_one_shot (a window whose reference rows
+    are known is not driven again, and then has no rollout for the figure)."""
     from toolchain.evaluation.baselines import IDMPlanner
 
     entries = closed_loop_entries(bank, settings.closed_loop_scenarios)
@@ -405,6 +410,8 @@ def run_closed_loop_tier(bank, planners: dict, fcfg: FeatureConfig, settings: Ti
                         row["speed"] = float(style_statistics(r.trajectory, r.agents, sc.log.ego_size)["speed"])
                         local[name][i] = (row, None)
                     seconds[name] += time.perf_counter() - t0
+                    if on_chunk is not None:
+                        on_chunk(name, {i: local[name][i] for i in chunks[c]})
                     if worst_of and name in worst_of:
                         kept[name] = roll
                     bar.update(len(scs) * entries[chunks[c][0]]["steps"])
@@ -556,7 +563,8 @@ def cache_path(key: str) -> Path:
 
 def load_cached(key: str) -> dict | None:
     """A planner's cached tier result ({"rows", "plans"?}: the rows of the tier's first entries, all
-    of them or the prefix a sequential run stopped at) or None (absent or unreadable: recomputed)."""
+    of them or the prefix a sequential run stopped at; "chunks": {index: (row, plan or None)} of the
+    chunks completed beyond it, a killed run's) or None (absent or unreadable: recomputed)."""
     from toolchain import safetensors_io, strict_json
 
     d = cache_path(key)
@@ -566,12 +574,48 @@ def load_cached(key: str) -> dict | None:
         if (d / "plans.safetensors").exists():
             arrays, _ = safetensors_io.load(d / "plans.safetensors", mmap=False)
             out["plans"] = np.array(arrays["plans"])
-        return out
     except (InputError, KeyError, TypeError, OSError):
-        return None
+        out = None
+    chunks = _load_chunks(d / CHUNKS)
+    if chunks:
+        out = out or {"rows": [], "seconds": None}
+        out["chunks"] = chunks
+    return out
+
+
+CHUNKS = "chunks"      # beside a cached prefix: one file per completed chunk, <first>-<end>.json
+
+
+def _load_chunks(d: Path) -> dict:
+    from toolchain import strict_json
+
+    got: dict = {}
+    for f in sorted(d.glob("*.json")):
+        try:
+            doc = strict_json.load_file(f)
+            plans = doc.get("plans")
+            part = {int(k): (row, None if plans is None else np.asarray(plans[k], dtype=np.float32)) for k, row in doc["rows"].items()}
+        except (InputError, KeyError, TypeError, ValueError, OSError):
+            continue                      # a damaged part is planned again
+        got.update(part)
+    return got
+
+
+def store_chunk(key: str, got: dict) -> None:
+    """One completed chunk's rows ({entry index: (row, plan or None)}) beside the key's prefix."""
+    from toolchain.atomic import write_json
+
+    idx = sorted(got)
+    doc = {"rows": {str(i): got[i][0] for i in idx}}
+    if got[idx[0]][1] is not None:
+        doc["plans"] = {str(i): np.asarray(got[i][1], dtype=np.float32).tolist() for i in idx}
+    d = cache_path(key) / CHUNKS
+    d.mkdir(parents=True, exist_ok=True)
+    write_json(d / f"{idx[0]:06d}-{idx[-1] + 1:06d}.json", doc)
 
 
 def store_cached(key: str, res: dict) -> None:
+    """The result's prefix of rows (and plans); the chunk files it now covers are removed."""
     from toolchain import safetensors_io
     from toolchain.atomic import write_json
 
@@ -580,14 +624,24 @@ def store_cached(key: str, res: dict) -> None:
     if "plans" in res:
         safetensors_io.save(d / "plans.safetensors", {"plans": np.ascontiguousarray(res["plans"], dtype=np.float32)})
     write_json(d / "rows.json", {"rows": res["rows"], "seconds": res.get("seconds")})
+    for f in (d / CHUNKS).glob("*.json"):
+        try:
+            covered = int(f.stem.split("-")[1]) <= len(res["rows"])
+        except (IndexError, ValueError):
+            covered = True                # not a chunk file of ours
+        if covered:
+            f.unlink(missing_ok=True)
 
 
 def known_rows(res: dict | None) -> dict:
-    """A cached result as the tier runners' `known` rows: {entry index: (row, plan or None)}."""
+    """A cached result as the tier runners' `known` rows: {entry index: (row, plan or None)}, the
+    prefix and the chunks beyond it."""
     if not res:
         return {}
     plans = res.get("plans")
-    return {i: (r, None if plans is None else plans[i]) for i, r in enumerate(res["rows"])}
+    out = dict(res.get("chunks", {}))
+    out.update({i: (r, None if plans is None else plans[i]) for i, r in enumerate(res["rows"])})
+    return out
 
 
 def prefix_result(got: dict) -> dict | None:
