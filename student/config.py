@@ -32,6 +32,10 @@ class DistillConfig:
     # the cached teacher-target pool: every train sample in `pool_views` perturbed views (the
     # teacher's recovery augmentation), each with TrainConfig.noise_per_sample (t, eps) draws
     pool_views: int = 2
+    # of every view's TrainConfig.noise_per_sample draws, this many are states on the teacher's own
+    # deterministic DDIM path (the deployable's timesteps, from a fresh x_T per view), at distinct
+    # steps drawn uniformly: where the deployed sampler goes, not only forward-noised logged futures
+    path_draws: int = 0
     # trajectory-level matching on a cached reference set of train scenes
     traj_scenes: int = 128
     traj_batch: int = 8           # scenes per trajectory-matching step
@@ -55,6 +59,8 @@ class DistillConfig:
             raise ValueError("loss weights must be >= 0 and not all 0")
         if not 0 <= self.ddim_share <= 1:
             raise ValueError("ddim_share must be in [0, 1]")
+        if not 0 <= self.path_draws <= self.ddim_steps:
+            raise ValueError("path_draws must be in [0, ddim_steps]")
         if self.ddim_steps < 1 or self.pool_views < 1 or self.traj_every < 1 or self.traj_batch < 1:
             raise ValueError("ddim_steps, pool_views, traj_every and traj_batch must be positive")
         if self.traj_scenes < 0 or not 1 <= self.traj_teacher_steps <= 1000:

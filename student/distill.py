@@ -145,7 +145,7 @@ def pool_key(teacher_dir: Path, teacher_meta: dict, data_dir: Path, cfg: TrainCo
             "train": {k: getattr(cfg, k) for k in ("seed", "noise_per_sample", "perturb_prob", "perturb_lateral",
                                                     "perturb_heading", "perturb_blend_s")},
             "distill": {k: getattr(dcfg, k) for k in ("ddim_share", "ddim_steps", "ddim_spacing", "pool_views", "traj_scenes",
-                                                      "traj_teacher_steps")},
+                                                      "traj_teacher_steps", "path_draws")},
             "block_map": block_map}
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:24]
 
@@ -208,9 +208,13 @@ def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSched
     dh = torch.randn(P, generator=g) * cfg.perturb_heading * pick
     t = tsampler.sample(P * R, g).view(P, R)
     eps = torch.randn(P, R, F, 2, generator=g)
-    views = (apply_perturbation(train_ds.gather(sample[s:s + 64].numpy()), dy[s:s + 64], dh[s:s + 64], cfg.perturb_blend_s)
-             for s in range(0, P, 64))
-    targets = teacher_targets(teacher, schedule, views, t, eps, block_map, dev, P, "teacher targets", quiet)
+
+    def views():
+        return (apply_perturbation(train_ds.gather(sample[s:s + 64].numpy()), dy[s:s + 64], dh[s:s + 64], cfg.perturb_blend_s)
+                for s in range(0, P, 64))
+    if dcfg.path_draws:
+        on_path(teacher, schedule, views(), t, eps, dcfg, g, dev, P, quiet)
+    targets = teacher_targets(teacher, schedule, views(), t, eps, block_map, dev, P, "teacher targets", quiet)
     S = min(dcfg.traj_scenes, N) if dcfg.w_traj > 0 else 0
     traj_sample = torch.from_numpy(np.unique(np.linspace(0, N - 1, S).astype(np.int64))) if S else torch.zeros(0, dtype=torch.long)
     S = len(traj_sample)
@@ -227,6 +231,41 @@ def build_pool(teacher: SDDPlanner, train_ds: DriveDataset, schedule: NoiseSched
                 bar.update(len(idx))
     return Pool(sample=sample, dy=dy, dh=dh, t=t, eps=eps, **targets, traj_sample=traj_sample, traj_xT=traj_xT,
                 traj_x0=traj_x0)
+
+
+@torch.no_grad()
+def on_path(teacher: SDDPlanner, schedule: NoiseSchedule, batches, t: torch.Tensor, eps: torch.Tensor, dcfg: DistillConfig,
+            g: torch.Generator, dev, total: int, quiet: bool) -> None:
+    """Replace the first `path_draws` of every view's (t, eps) draws, in place, by states on the
+    teacher's deterministic DDIM path over the deployable's timesteps from a fresh x_T: at distinct
+    steps i drawn uniformly, t = t_i and eps = (x_{t_i} - sqrt(a_t) x_0) / sqrt(1 - a_t) against the
+    view's logged future x_0, so q_sample(x_0, t, eps) is the path's state (the losses' x_t)."""
+    sampler = DDIMSampler(schedule, eta=0.0, spacing=dcfg.ddim_spacing)
+    sampler.set_timesteps(timesteps=ddim_timesteps(schedule.T, dcfg.ddim_steps, dcfg.ddim_spacing))
+    steps = list(sampler.timesteps)
+    n_path, F = dcfg.path_draws, eps.shape[2]
+    x_T = torch.randn(total, F, 2, generator=g)
+    pick = torch.rand(total, len(steps), generator=g).argsort(-1)[:, :n_path]          # distinct steps per view
+    s = 0
+    with Progress(total, f"teacher DDIM-{len(steps)} paths", unit="view", quiet=quiet) as bar:
+        for b in batches:
+            b = to_device(b, dev)
+            n = b["style"].shape[0]
+            prep = teacher.prepare(teacher.encode(b), 1)
+            x0 = teacher.normalizer.traj_to_model(b["ego_future"][..., :2])
+            x = x_T[s:s + n].to(dev)
+            want = pick[s:s + n].to(dev)
+            for i, ti in enumerate(steps):
+                for r in range(n_path):             # the state the step at index i starts from
+                    rows = (want[:, r] == i).nonzero().flatten()
+                    if len(rows):
+                        a = schedule.alpha_bar(torch.full((len(rows),), ti, dtype=torch.long, device=dev), x0[rows])
+                        t[s + rows.cpu(), r] = ti
+                        eps[s + rows.cpu(), r] = ((x[rows] - a.sqrt() * x0[rows]) / (1.0 - a).sqrt()).float().cpu()
+                tt = torch.full((1,), ti, dtype=torch.long, device=dev)
+                x, _ = sampler.step(teacher.eps(x, tt, prep), ti, x, clip_x0=CLIP_X0)
+            s += n
+            bar.update(n)
 
 
 def denoise(model: SDDPlanner, sampler, cond: dict, x: torch.Tensor, clip: float | None = CLIP_X0) -> torch.Tensor:

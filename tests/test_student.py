@@ -116,6 +116,43 @@ def test_each_loss_is_zero_when_student_and_teacher_agree(teacher):
     tap.close()
 
 
+def test_on_path_draws_are_the_teachers_own_ddim_states(teacher):
+    """`path_draws`: the replaced (t, eps) draws put q_sample(x_0, t, eps) on the teacher's
+    deterministic DDIM path from the view's fresh x_T (the state the step at t starts from), at
+    distinct steps per view; the other draws are left as they were."""
+    from student.distill import CLIP_X0, on_path
+
+    t, meta, _ = teacher
+    schedule = NoiseSchedule()
+    b = _batch(meta)
+    n, R, F = b["style"].shape[0], 3, t.cfg.future
+    dcfg = DistillConfig(path_draws=2, ddim_steps=5)
+    tt = torch.randint(0, 1000, (n, R), generator=torch.Generator().manual_seed(1))
+    eps = torch.randn(n, R, F, 2, generator=torch.Generator().manual_seed(2))
+    t0, e0 = tt.clone(), eps.clone()
+    on_path(t, schedule, [b], tt, eps, dcfg, torch.Generator().manual_seed(3), "cpu", n, quiet=True)
+    assert torch.equal(tt[:, 2], t0[:, 2]) and torch.equal(eps[:, 2], e0[:, 2])
+    assert (tt[:, 0] != tt[:, 1]).all()
+    # the same path, walked here: x_T from the generator's first draw
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(n, F, 2, generator=g)
+    sampler = DDIMSampler(schedule, eta=0.0, spacing=dcfg.ddim_spacing)
+    sampler.set_timesteps(timesteps=ddim_timesteps(1000, 5, dcfg.ddim_spacing))
+    x0 = t.normalizer.traj_to_model(b["ego_future"][..., :2])
+    states = {}
+    with torch.no_grad():
+        prep = t.prepare(t.encode(b), 1)
+        for ti in sampler.timesteps:
+            states[ti] = x.clone()
+            x, _ = sampler.step(t.eps(x, torch.full((1,), ti), prep), ti, x, clip_x0=CLIP_X0)
+    for r in range(2):
+        for j in range(n):
+            ti = int(tt[j, r])
+            assert ti in states
+            got = schedule.q_sample(x0[j:j + 1], tt[j:j + 1, r], eps[j:j + 1, r])
+            assert torch.allclose(got, states[ti][j:j + 1], atol=1e-5)
+
+
 def test_the_ground_truth_term_is_the_diffusion_loss(teacher):
     from teacher.train import diffusion_loss
 
