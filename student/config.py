@@ -42,6 +42,9 @@ class DistillConfig:
     traj_every: int = 4           # a trajectory-matching term every k-th step
     traj_teacher_steps: int = 1000  # the teacher's deterministic (eta = 0) pass over this many steps
     init: str = "teacher"         # teacher (weight selection from the teacher) | random
+    # keep the teacher's encoder as it is (copied whole, not trained): only the denoiser learns, and
+    # the student's scene encoding is the teacher's (needs the encoder sizes of the teacher)
+    freeze_encoder: bool = False
     # on-policy distillation (DAgger, student/onpolicy.py): the last rounds x `on_policy_steps` of the
     # TrainConfig steps; before each round the student drives closed loop on train windows and the
     # teacher labels the states it visits; those states are a share of every batch after

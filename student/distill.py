@@ -298,15 +298,18 @@ def teacher_pool(teacher, teacher_dir, teacher_meta, data_dir, train_ds, schedul
 # ---- the losses ---------------------------------------------------------------------------------------
 def distill_losses(student: SDDPlanner, proj: Projections, schedule: NoiseSchedule, batch: dict, t: torch.Tensor,
                    eps: torch.Tensor, eps_teacher: torch.Tensor, z_t: torch.Tensor, z_valid: torch.Tensor,
-                   blocks_t: torch.Tensor, reps: int, tap: BlockTap) -> dict[str, torch.Tensor]:
-    """The per-term losses of one batch (B views x `reps` draws); blocks_t (B reps, nb, tokens, D_t)."""
+                   blocks_t: torch.Tensor, reps: int, tap: BlockTap, path_draws: int = 0) -> dict[str, torch.Tensor]:
+    """The per-term losses of one batch (B views x `reps` draws); blocks_t (B reps, nb, tokens, D_t).
+    The first `path_draws` draws of every view are states on the teacher's DDIM path (`on_path`):
+    no ground-truth noise exists for them, so the ground-truth term reads the other draws only."""
     x0 = student.normalizer.traj_to_model(batch["ego_future"][..., :2]).repeat_interleave(reps, 0)
     x_t = schedule.q_sample(x0, t, eps)
     cond = student.encode(batch)
     tap.take()
     e_s = student.eps(x_t, t, student.prepare(cond, reps))
     h_s = tap.take()
-    out = {"eps_teacher": (e_s - eps_teacher).pow(2).mean(), "eps_true": (e_s - eps).pow(2).mean(),
+    forward = (torch.arange(e_s.shape[0], device=e_s.device) % reps) >= path_draws     # forward-noised draws
+    out = {"eps_teacher": (e_s - eps_teacher).pow(2).mean(), "eps_true": (e_s - eps)[forward].pow(2).mean(),
            "feat_encoder": relative_error(proj.z(cond["z"]), z_t.float(), z_valid.float())}
     out["feat_denoiser"] = torch.stack([relative_error(p(h), blocks_t[:, j].float())
                                         for j, (p, h) in enumerate(zip(proj.blocks, h_s))]).mean()
@@ -432,6 +435,9 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
     if dcfg.on_policy_rounds and dcfg.on_policy_rounds * dcfg.on_policy_steps >= cfg.steps:
         raise InputError(None, f"on-policy rounds take the last on_policy_rounds x on_policy_steps "
                                f"({dcfg.on_policy_rounds} x {dcfg.on_policy_steps}) of the {cfg.steps} steps: fewer, or more steps")
+    if dcfg.path_draws and dcfg.path_draws >= cfg.noise_per_sample:
+        raise InputError(None, f"path_draws ({dcfg.path_draws}) must leave some of the noise_per_sample ({cfg.noise_per_sample}) "
+                               "draws forward-noised (the ground-truth term reads those)")
     if dcfg.on_policy_rounds and cfg.batch_size // dist_info.world < 2:
         raise InputError(None, "on-policy distillation needs at least 2 samples per process and batch")
     if dist_info.main:    # before the teacher pool, not after the training
@@ -452,6 +458,15 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
     schedule = NoiseSchedule(schedule_cfg)
     student, init = build_student(teacher, tmeta, sizes, dcfg, cfg.seed)
     student = student.to(dev)
+    if dcfg.freeze_encoder:
+        t_enc = teacher.encoder.state_dict()
+        s_enc = student.encoder.state_dict()
+        if dcfg.init != "teacher" or set(t_enc) != set(s_enc) or any(not torch.equal(t_enc[k], s_enc[k].to(t_enc[k].device))
+                                                                     for k in s_enc):
+            raise InputError(None, "freeze_encoder keeps the teacher's encoder: the student needs init = 'teacher' and the "
+                                   "teacher's encoder sizes (d_model, heads and the encoder's layers)")
+        for p in student.encoder.parameters():
+            p.requires_grad_(False)
     block_map = layer_map(len(student.denoiser.blocks), len(teacher.denoiser.blocks))
     timesteps = ddim_timesteps(schedule.T, dcfg.ddim_steps, dcfg.ddim_spacing)
     tsampler = TimestepSampler(schedule.T, timesteps, dcfg.ddim_share)
@@ -489,7 +504,7 @@ def distill(teacher_dir: str | Path, data_dir: str | Path, out_dir: str | Path, 
         b = to_device({k: torch.cat([p[k] for p in parts]) for k in parts[0]}, dev)
         terms = distill_losses(student, proj, schedule, b, b["t"].reshape(-1), b["eps"].reshape(-1, *pool.eps.shape[2:]),
                                b["eps_teacher"].reshape(-1, *pool.eps.shape[2:]), b["z"], b["z_valid"],
-                               b["blocks"].reshape(-1, *pool.blocks.shape[2:]), R, tap)
+                               b["blocks"].reshape(-1, *pool.blocks.shape[2:]), R, tap, dcfg.path_draws)
         loss = sum(w[k] * v for k, v in terms.items() if w[k] > 0)
         if dcfg.w_traj > 0 and S and step % dcfg.traj_every == 0:
             k = step // dcfg.traj_every

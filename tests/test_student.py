@@ -314,6 +314,32 @@ def test_a_student_keeps_the_teachers_encoder_with_a_narrower_denoiser(teacher):
         student_config(t.cfg, {"denoiser_d_model": "x"})
 
 
+def test_a_frozen_encoder_stays_the_teachers_and_on_path_draws_train(teacher, tmp_path):
+    """freeze_encoder: after distillation (with on-path draws) the student's encoder is still the
+    teacher's, bit for bit, its denoiser has learned; a student whose encoder sizes differ is
+    refused with one line."""
+    from dataclasses import replace
+
+    t, meta, tdir = teacher
+    sizes, tcfg, dcfg = load_distill_preset("smoke")
+    sizes = {"denoiser_d_model": t.cfg.d_model // 2, "denoiser_heads": 1, "denoiser_layers": 1}
+    dcfg = replace(dcfg, freeze_encoder=True, path_draws=1)
+    tcfg = replace(tcfg, steps=6, ckpt_every=6, val_every=6)
+    distill(tdir, meta["dataset"]["path"], tmp_path / "a", sizes, tcfg, dcfg, quiet=True, cache_dir=tmp_path / "cache")
+    s, _ = load_model(tmp_path / "a" / "model")
+    te = t.encoder.state_dict()
+    assert all(torch.equal(v, te[k]) for k, v in s.encoder.state_dict().items())
+    init = SDDPlanner(student_config(t.cfg, sizes), meta["normalization"])
+    init_from_teacher(init, t)
+    assert any(not torch.equal(v, init.denoiser.state_dict()[k]) for k, v in s.denoiser.state_dict().items())
+    with pytest.raises(InputError, match="freeze_encoder"):
+        distill(tdir, meta["dataset"]["path"], tmp_path / "b", {"d_model": t.cfg.d_model // 2, "heads": 1}, tcfg, dcfg,
+                quiet=True, cache_dir=tmp_path / "cache")
+    with pytest.raises(InputError, match="path_draws"):
+        distill(tdir, meta["dataset"]["path"], tmp_path / "c", sizes, tcfg, replace(dcfg, path_draws=tcfg.noise_per_sample),
+                quiet=True, cache_dir=tmp_path / "cache")
+
+
 def test_a_config_file_merges_over_the_preset(tmp_path):
     """`sddt distill --preset P --config F`: F's keys replace P's, the keys F leaves out keep P's
     (a file with only [distill] no longer gives a teacher-sized student)."""

@@ -141,6 +141,7 @@ def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable
     if dist_info.main:     # OUT/model is replaced at the end: refuse now, not after the training, if it holds other files
         refuse_foreign(out / "model", CHECKPOINT_ENTRIES, f"`sddt {'distill' if label == 'distill' else 'train-teacher'}`")
     ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    frozen = {n for n, p in model.named_parameters() if not p.requires_grad}      # copied, not averaged (exact)
     named = list(model.named_parameters()) + ([] if aux is None else [(f"aux.{n}", p) for n, p in aux.named_parameters()])
     params = [p for _, p in named]
     opt = torch.optim.AdamW([{"params": [p for _, p in named if p.ndim >= 2], "weight_decay": cfg.weight_decay},
@@ -213,7 +214,7 @@ def fit(*, out: str | Path, model: nn.Module, cfg, meta: dict, loss_fn: Callable
                 # so early checkpoints are not dominated by the initial weights
                 decay = min(cfg.ema_decay, (1 + step) / (10 + step))
                 for k, v in model.state_dict().items():
-                    if v.dtype.is_floating_point:
+                    if v.dtype.is_floating_point and k not in frozen:
                         ema[k].mul_(decay).add_(v.detach(), alpha=1 - decay)
                     else:
                         ema[k].copy_(v)
