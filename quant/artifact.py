@@ -132,8 +132,11 @@ def _precision_table(policy: PrecisionPolicy, calib: dict, sens: dict | None, wo
         if c:
             row.update({"observer": c["observer"], "range": c["range"]})
         if sens and n in sens["per_layer"]:
-            row["sensitivity_median_ade"] = sens["per_layer"][n]["median_ade"]
-            row["sensitivity_mean_ade"] = sens["per_layer"][n]["mean_ade"]
+            pl = sens["per_layer"][n]
+            row["sensitivity_median_ade"] = pl["median_ade"]
+            row["sensitivity_mean_ade"] = pl["mean_ade"]
+            row["sensitivity_safety_flips"] = pl["safety_flips"]
+            row["sensitivity_collision_cost_added"] = pl["collision_cost_added"]
             row["fp16_fallback"] = n in sens["fp16_fallback"]
         if wonly and n in wonly.get("per_layer", {}):
             row["weight_only_median_ade"] = wonly["per_layer"][n]["median_ade"]
@@ -265,13 +268,20 @@ def report_markdown(r: dict) -> str:
     if s:
         lines += [f"Sensitivity ({s['scenes']} scenes; budget median ADE {s['budget_median_ade']} m, met: {s['met']}): "
                   f"FP16 fallback {s['fp16_fallback'] or 'none'}; FP16 parts alone (no INT8) median ADE {s['fp16_only']['median_ade']} m.", ""]
-    lines += ["| layer | precision | observer | range | sensitivity median ADE (m) |", "|---|---|---|---|---:|"]
+    lines += ["Sensitivity columns: each layer alone in INT8 against the FP32 student's selection (same scenes, same noise): "
+              "safety flips (scenes whose selected plan took or left the fallback stop, or gained or lost a predicted agent "
+              "within the collision radius), the selected plan's collision cost added, the selected plans' median ADE; "
+              "layers are ranked in that order for the FP16 fallback.", "",
+              "| layer | precision | observer | range | safety flips | collision cost added | median ADE (m) |",
+              "|---|---|---|---|---:|---:|---:|"]
     for row in r["layers"]:
         if row["kind"] != "linear":
             continue
         rng = row.get("range")
         rng = "" if rng is None else (f"{rng[0]:.4g}" if len(rng) == 1 else f"{min(rng):.3g}..{max(rng):.3g} (per step)")
-        lines.append(f"| {row['name']} | {row['precision']} | {row.get('observer', '')} | {rng} | {row.get('sensitivity_median_ade', '')} |")
+        lines.append(f"| {row['name']} | {row['precision']} | {row.get('observer', '')} | {rng} | "
+                     f"{row.get('sensitivity_safety_flips', '')} | {row.get('sensitivity_collision_cost_added', '')} | "
+                     f"{row.get('sensitivity_median_ade', '')} |")
     other = [f"{row['name']} {row['precision']}" for row in r["layers"] if row["kind"] != "linear"]
     lines += ["", "Attention matmuls and softmax, parameter storage: " + ", ".join(other)]
     return "\n".join(lines)

@@ -6,15 +6,21 @@ calibrate: the model with its INT8 layers still in FP32 (the FP16 parts already 
     of the 15 steps (the cross-attention keys / values of z_style, computed once per call, at
     step -1). Seeded: the scenes and the sampler noise come from `seed`, so two runs give the same
     scales.
-sensitivity: each INT8-eligible layer alone in INT8 (everything else FP32), the selected plans'
-    ADE against the FP32 student under the same noise; then, from the full policy, the most
-    sensitive layers move to FP16 one at a time until the median ADE meets the budget.
+sensitivity: each INT8-eligible layer alone in INT8 (everything else FP32) plans the sensitivity
+    scenes under the FP32 student's noise, and is measured on what selection picks: first its
+    safety flips (scenes whose selected plan changes safety class against the FP32 student's: the
+    fallback stop taken or left, a predicted agent within the collision radius or not), then the
+    selected plan's collision cost C_col added (mean over scenes of the increase only), then the
+    selected plans' ADE. Layers are ranked in that order; then, from the full policy, the
+    top-ranked layers move to FP16 one at a time until the median ADE meets the budget.
 weight_only: the FP16 linear layers stored as weight-only INT8 (`int8w`), all of them on top of
     the INT8 policy; when that misses the budget, each alone (everything else FP32) ranks them and
     the most sensitive move back to FP16 one at a time until the median ADE meets it again.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -44,21 +50,55 @@ def calibration_indices(n_train: int, cfg: QuantConfig) -> np.ndarray:
     return np.sort(rng.permutation(n_train)[: min(cfg.calib_scenes, n_train)])
 
 
+@dataclass(frozen=True)
+class Selected:
+    """What selection picked in each scene (S rows): the plan and its safety facts."""
+    plans: torch.Tensor          # (S, F, 2)
+    collision: torch.Tensor      # (S,) C_col of the chosen candidate (0 for the fallback stop)
+    hit: torch.Tensor            # (S,) bool: a predicted agent within the collision radius of the chosen plan
+    fallback: torch.Tensor       # (S,) bool: no valid candidate, the fallback stop was planned
+
+
+def _selected(out) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A PlanOutput -> the chosen candidate's (C_col, hit, fallback), each (B,)."""
+    pick = out.choice.clamp(min=0)[:, None]
+    col = out.cost["collision"].gather(1, pick)[:, 0]
+    hit = out.cost["hit"].gather(1, pick)[:, 0] > 0
+    fb = out.fallback.bool()
+    return torch.where(fb, torch.zeros_like(col), col), hit & ~fb, fb
+
+
 @torch.no_grad()
 def plan_scenes(model, schedule: NoiseSchedule, pcfg: PlannerConfig, ds, idx: np.ndarray, batch: int, seed: int,
-                progress: Progress | None = None, style: int | None = None) -> torch.Tensor:
+                progress: Progress | None = None, style: int | None = None, safety: bool = False):
     """Selected plans (S, F, 2) for the scenes idx, batch by batch; batch b uses noise seed + b.
     `model` may be a ready Planner (a compiled one: its own config is used). `style`: command
-    every scene with this style index instead of its own (the same noise for every style)."""
+    every scene with this style index instead of its own (the same noise for every style).
+    `safety`: -> Selected (the plans with their safety facts) instead."""
     planner = model if isinstance(model, Planner) else Planner(model, schedule, pcfg)
-    out = []
+    plans, facts = [], []
     for b, lo in enumerate(range(0, len(idx), batch)):
         bt = ds.gather(idx[lo:lo + batch])
         st = None if style is None else torch.full_like(bt["style"], style)
-        out.append(planner.plan(bt, style=st, seed=seed + b).plan[..., :2])
+        out = planner.plan(bt, style=st, seed=seed + b)
+        plans.append(out.plan[..., :2])
+        if safety:
+            facts.append(_selected(out))
         if progress is not None:
             progress.update(len(idx[lo:lo + batch]))
-    return torch.cat(out)
+    if not safety:
+        return torch.cat(plans)
+    col, hit, fb = (torch.cat(f) for f in zip(*facts))
+    return Selected(torch.cat(plans), col, hit, fb)
+
+
+def safety_effect(sel: Selected, ref: Selected) -> dict:
+    """What a variant's selection does to safety against the reference's, same scenes and noise:
+    the scenes whose selected plan changed safety class (fallback taken or left, a predicted hit
+    or not), and the collision cost added (mean over scenes of the increase; decreases count 0)."""
+    flips = (sel.fallback != ref.fallback) | (sel.hit != ref.hit)
+    added = (sel.collision - ref.collision).clamp(min=0.0)
+    return {"safety_flips": int(flips.sum()), "collision_cost_added": round(float(added.mean()), 5)}
 
 
 def summary(a: np.ndarray) -> dict:
@@ -158,15 +198,16 @@ def _fall_back(cur: PrecisionPolicy, order: list[str], med: float, budget: float
 
 
 @torch.no_grad()
-def reference_plans(student, schedule: NoiseSchedule, ds, cfg: QuantConfig, timesteps: list[int], progress=None) -> torch.Tensor:
-    """The FP32 student's selected plans on the sensitivity scenes, the searches' reference."""
+def reference_plans(student, schedule: NoiseSchedule, ds, cfg: QuantConfig, timesteps: list[int], progress=None) -> Selected:
+    """What the FP32 student's selection picks on the sensitivity scenes, the searches' reference."""
     idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
-    return plan_scenes(student, schedule, planner_config(cfg, timesteps), ds, idx, cfg.calib_batch, cfg.seed + 10_000, progress)
+    return plan_scenes(student, schedule, planner_config(cfg, timesteps), ds, idx, cfg.calib_batch, cfg.seed + 10_000, progress,
+                       safety=True)
 
 
 @torch.no_grad()
 def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, schedule: NoiseSchedule, ds, cfg: QuantConfig,
-                timesteps: list[int], quiet: bool = False, ref: torch.Tensor | None = None) -> tuple[PrecisionPolicy, dict]:
+                timesteps: list[int], quiet: bool = False, ref: Selected | None = None) -> tuple[PrecisionPolicy, dict]:
     """-> (the policy after the FP16 fallback, the analysis). `ref`: reference_plans, when already made."""
     idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
     pcfg = planner_config(cfg, timesteps)
@@ -175,18 +216,23 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
     prog = Progress(len(idx) * (len(int8) + (2 if ref is not None else 3)), "sensitivity", unit="plans", quiet=quiet)
     ref = reference_plans(student, schedule, ds, cfg, timesteps, prog) if ref is None else ref
 
+    def select(pol) -> Selected:
+        return plan_scenes(build(student, norm, pol, qparams, timesteps), schedule, pcfg, ds, idx, cfg.calib_batch,
+                           cfg.seed + 10_000, prog, safety=True)
+
     def median_ade(pol):
-        plans = plan_scenes(build(student, norm, pol, qparams, timesteps), schedule, pcfg, ds, idx, cfg.calib_batch,
-                            cfg.seed + 10_000, prog)
-        ade, _ = ade_fde(plans, ref)
+        ade, _ = ade_fde(select(pol).plans, ref.plans)
         return float(np.median(ade)), float(np.mean(ade))
 
     per_layer = {}
     for n in int8:
-        med, mean = median_ade(fp32.with_precision(n, "int8"))
-        per_layer[n] = {"median_ade": round(med, 5), "mean_ade": round(mean, 5)}
+        sel = select(fp32.with_precision(n, "int8"))
+        ade, _ = ade_fde(sel.plans, ref.plans)
+        per_layer[n] = {**safety_effect(sel, ref), "median_ade": round(float(np.median(ade)), 5),
+                        "mean_ade": round(float(np.mean(ade)), 5)}
     fp16_only = median_ade(policy.with_precision(int8, "fp16"))
-    order = sorted(int8, key=lambda n: (-per_layer[n]["median_ade"], -per_layer[n]["mean_ade"], n))
+    order = sorted(int8, key=lambda n: (-per_layer[n]["safety_flips"], -per_layer[n]["collision_cost_added"],
+                                        -per_layer[n]["median_ade"], -per_layer[n]["mean_ade"], n))
     cur = policy
     med, mean = median_ade(cur)
     search = [{"fp16_fallback": [], "median_ade": round(med, 5), "mean_ade": round(mean, 5)}]
@@ -194,7 +240,9 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
     cur, moved, steps, med = _fall_back(cur, order, med, cfg.budget_ade, median_ade, "fp16_fallback")
     search += steps
     prog.close()
-    analysis = {"scenes": int(len(idx)), "split": "train", "metric": "ADE (m) of the selected plan vs the FP32 student, same noise",
+    analysis = {"scenes": int(len(idx)), "split": "train",
+                "metric": "against the FP32 student's selection, same noise: safety flips (fallback or predicted hit changed), "
+                          "then the selected plan's collision cost added, then the selected plans' ADE (m); the budget is on the ADE",
                 "budget_median_ade": cfg.budget_ade, "met": med <= cfg.budget_ade, "per_layer": per_layer,
                 "ranking": order, "fp16_only": {"median_ade": round(fp16_only[0], 5), "mean_ade": round(fp16_only[1], 5)},
                 "search": search, "fp16_fallback": moved}
@@ -204,7 +252,7 @@ def sensitivity(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
 @torch.no_grad()
 def weight_only(student, norm: dict, policy: PrecisionPolicy, qparams: dict, schedule: NoiseSchedule, ds, cfg: QuantConfig,
                 timesteps: list[int], basis: str = "fp32", quiet: bool = False,
-                ref: torch.Tensor | None = None) -> tuple[PrecisionPolicy, dict]:
+                ref: Selected | None = None) -> tuple[PrecisionPolicy, dict]:
     """-> (the policy with the FP16 linear layers that tolerate it in int8w, the analysis). `ref`:
     reference_plans, when already made (the sensitivity analysis's)."""
     idx = calibration_indices(len(ds), cfg)[: cfg.sensitivity_scenes]
@@ -217,7 +265,7 @@ def weight_only(student, norm: dict, policy: PrecisionPolicy, qparams: dict, sch
     def median_ade(pol, b=basis):
         plans = plan_scenes(build(student, norm, pol, qparams, timesteps, basis=b), schedule, pcfg, ds, idx,
                             cfg.calib_batch, cfg.seed + 10_000, prog)
-        ade, _ = ade_fde(plans, ref)
+        ade, _ = ade_fde(plans, ref.plans)
         return round(float(np.median(ade)), 5), round(float(np.mean(ade)), 5)
 
     start = median_ade(policy)

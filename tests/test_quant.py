@@ -300,6 +300,10 @@ def test_quantize_report_and_sensitivity(artifact):
     # the budget (1e-9 m) cannot be met by a partly INT8 model: the search moves layers to FP16, most sensitive first
     assert sens["fp16_fallback"] == sens["ranking"][:len(sens["fp16_fallback"])] and len(sens["search"]) >= 2
     assert all(r["precision"] == "fp16" for r in lin if r["name"] in sens["fp16_fallback"])
+    # ranked by what each layer does to the selected plans: safety flips, then collision cost added, then ADE
+    key = [(-p["safety_flips"], -p["collision_cost_added"], -p["median_ade"], -p["mean_ade"], n)
+           for n, p in ((n, sens["per_layer"][n]) for n in sens["ranking"])]
+    assert key == sorted(key) and all(p["safety_flips"] >= 0 and p["collision_cost_added"] >= 0 for p in sens["per_layer"].values())
     assert rep["fidelity"]["scenes"] == 4 and (root / "q" / "report.md").read_text().startswith("# Quantization report")
 
 
@@ -433,3 +437,16 @@ def test_basis_precision_and_the_weight_only_search(smoke_model, dataset_dir, ca
         assert rep["met"] and all(pol[n] == "fp16" for n in rep["kept_fp16"])
     pol, rep = weight_only(model, meta["normalization"], policy, q, NoiseSchedule(), train, TINY, ts, quiet=True)
     assert rep["skipped"] and pol == policy                                   # the INT8 policy alone misses 1e-9 m
+
+
+def test_safety_effect_counts_class_changes_and_only_added_collision_cost():
+    from quant.calibrate import Selected, safety_effect
+
+    plans = torch.zeros(4, 8, 2)
+    ref = Selected(plans, torch.tensor([0.5, 0.0, 1.0, 0.2]), torch.tensor([False, False, True, False]),
+                   torch.tensor([False, False, False, True]))
+    assert safety_effect(ref, ref) == {"safety_flips": 0, "collision_cost_added": 0.0}
+    sel = Selected(plans, torch.tensor([0.9, 0.0, 0.0, 0.2]), torch.tensor([False, True, True, False]),
+                   torch.tensor([False, False, False, False]))
+    # scene 1 gains a predicted hit, scene 3 leaves the fallback; cost +0.4 in scene 0, the drop in scene 2 counts 0
+    assert safety_effect(sel, ref) == {"safety_flips": 2, "collision_cost_added": 0.1}
