@@ -261,7 +261,7 @@ def test_agent_cut_and_vectorised_ttc_equal_the_plain_computation(bank_dir):
 
 def _ttc_plain(traj, ego_size, agents, horizon, cfg):
     """The step-by-step time-to-collision check (the definition the vectorised one must equal)."""
-    from toolchain.evaluation.geometry import box_corners, boxes_overlap
+    from toolchain.geometry import box_corners, boxes_overlap
     from toolchain.evaluation.metrics import DT, raw_speed
 
     if not len(agents.length):

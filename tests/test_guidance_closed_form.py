@@ -12,7 +12,8 @@ from toolchain.planning.guidance import (GuidanceConfig, _pullback, agent_distan
                                          desired_speed, energy_grad, fused_energy, guide, lam, speed_energy, speeds, weights)
 from toolchain.planning.safety import SafetyConfig, fallback_stop
 from toolchain.planning.scene import DT, SceneContext
-from toolchain.planning.selection import FeasibilityLimits, SelectionConfig, _wrap, make_feasible, select
+from toolchain.geometry import wrap_angle_t
+from toolchain.planning.selection import FeasibilityLimits, SelectionConfig, make_feasible, select
 
 from tests.scenes import safety_fields
 
@@ -82,7 +83,7 @@ def _old_make_feasible(x, v0, lim):
         target = torch.where(moving, raw_heading[:, k], th)
         step_len = vk * DT
         kmax = torch.minimum(torch.full_like(vk, lim.kappa_max), lim.yaw_rate_max / vk.clamp(min=0.1))
-        dth = _wrap(target - th).clamp(min=-(kmax * step_len), max=kmax * step_len)
+        dth = wrap_angle_t(target - th).clamp(min=-(kmax * step_len), max=kmax * step_len)
         th = th + dth
         px = px + step_len * torch.cos(th)
         py = py + step_len * torch.sin(th)

@@ -128,7 +128,7 @@ def test_background_traffic_does_not_overlap_the_ego(logs):
 
 
 def test_one_oriented_box_overlap_test():
-    from toolchain.evaluation import geometry
+    from toolchain import geometry
     from toolchain.synth import traffic
 
     assert traffic.boxes_overlap is geometry.boxes_overlap      # the simulator has no SAT of its own

@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from toolchain.geometry import wrap_angle
 from toolchain.logformat.reader import DriveLog
 from toolchain.logformat.topics import LIGHT_STATES, MAX_OBJECTS, STYLES
 
@@ -87,8 +88,7 @@ def from_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarr
     return np.stack([c * x - s * y + origin[0], s * x + c * y + origin[1]], axis=-1)
 
 
-def wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+wrap = wrap_angle
 
 
 def _resample(poly: np.ndarray, n: int) -> np.ndarray:

@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolchain.geometry import wrap_angle
 from toolchain import strict_json
 from toolchain.atomic import sha256_file, write_json
 from toolchain.errors import InputError
@@ -141,7 +142,7 @@ def _ego_frame(ego_row: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndar
 def _route_ahead(log, f: int, ahead: float) -> tuple[np.ndarray | None, list]:
     """The route's centreline from the ego's projection to `ahead` m on, and the route's lanes."""
     from toolchain.dataset.features import route_centerline
-    from toolchain.evaluation.geometry import project_to_polyline
+    from toolchain.geometry import project_to_polyline
 
     ids = tuple(log.route_at(int(log.t_ns[f])) or ())
     poly, cum = route_centerline(log, ids)
@@ -158,7 +159,7 @@ def _route_ahead(log, f: int, ahead: float) -> tuple[np.ndarray | None, list]:
 def window_tags(log, frames: np.ndarray) -> list[str]:
     """The KINDS (but free_road) seen over `frames` of `log` (see the module's rules), in KINDS' order,
     or ["free_road"]."""
-    from toolchain.evaluation.geometry import points_in_polygons
+    from toolchain.geometry import points_in_polygons
     from toolchain.logformat.topics import OBJECT_CLASSES
 
     VEH, PED, CYC, STATIC = (OBJECT_CLASSES.index(c) for c in ("vehicle", "pedestrian", "cyclist", "static_obstacle"))
@@ -224,7 +225,7 @@ def window_tags(log, frames: np.ndarray) -> list[str]:
             lon = _ego_frame(e, end[None])[0][0]
             lh = np.arctan2(*(ln.centerline[-1] - ln.centerline[-2])[::-1])
             if (dist[j] < 8.0 and 0 < lon < 100 and rlon[-1] > lon + 30
-                    and abs((lh - rh[j] + np.pi) % (2 * np.pi) - np.pi) < np.radians(30)):
+                    and abs(wrap_angle(lh - rh[j])) < np.radians(30)):
                 tags.add("merge")
                 break
     out = [k for k in KINDS if k in tags]

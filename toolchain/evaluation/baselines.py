@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from toolchain.evaluation.geometry import polyline_arclength, project_to_polyline
+from toolchain.geometry import polyline_arclength, project_to_polyline
 from toolchain.synth.traffic import idm_acceleration
 
 DT = 0.1

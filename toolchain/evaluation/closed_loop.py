@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from toolchain.dataset.features import FeatureConfig, SampleExtractor, from_ego
-from toolchain.evaluation.geometry import polyline_arclength, project_to_polyline
+from toolchain.geometry import polyline_arclength, project_to_polyline, wrap_angle
 from toolchain.evaluation.metrics import SceneAgents
 from toolchain.evaluation.scenario import Scenario, track_states
 from toolchain.logformat.topics import STYLES
@@ -45,10 +45,6 @@ class Rollout:
     @property
     def trajectory(self) -> np.ndarray:
         return self.ego[:, :3]
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 # the reactive agents' IDM parameters
@@ -177,7 +173,7 @@ def _track(ego: np.ndarray, plan_w: np.ndarray, wheelbase: float, delta_prev: fl
     yaw_rate = vm * np.tan(delta) / wheelbase
     h_new = h + yaw_rate * DT
     hm = 0.5 * (h + h_new)
-    row = np.array([x + vm * np.cos(hm) * DT, y + vm * np.sin(hm) * DT, _wrap(h_new), v_new, 0.0,
+    row = np.array([x + vm * np.cos(hm) * DT, y + vm * np.sin(hm) * DT, wrap_angle(h_new), v_new, 0.0,
                     (v_new - v) / DT, vm * yaw_rate, yaw_rate])
     return row, delta
 
@@ -225,7 +221,7 @@ def run_closed_loop(scenarios: list[Scenario], planner, features: FeatureConfig,
             for j, i in enumerate(active):
                 e = ego[i]
                 pw = from_ego(plans[j, :, :2], e[:2], float(e[2]))
-                plan_w = np.column_stack([pw, _wrap(plans[j, :, 2] + e[2])])
+                plan_w = np.column_stack([pw, wrap_angle(plans[j, :, 2] + e[2])])
                 if record_plans:
                     rollouts[i].plans.append(plan_w)
                 ego[i], steer[i] = _track(e, plan_w, scenarios[i].log.wheelbase, steer[i])
@@ -259,7 +255,7 @@ def open_loop_plans(scenarios: list[Scenario], planner, features: FeatureConfig,
             for j, (i, f) in enumerate(chunk):
                 e = scenarios[i].log.ego[f]
                 pw = from_ego(plans[j, :, :2], e[:2], float(e[2]))
-                traj = np.vstack([e[:3], np.column_stack([pw, _wrap(plans[j, :, 2] + e[2])])])
+                traj = np.vstack([e[:3], np.column_stack([pw, wrap_angle(plans[j, :, 2] + e[2])])])
                 out.append((scenarios[i], f, traj))
             bar.update(len(chunk))
     return out

@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from toolchain.evaluation.geometry import box_corners, boxes_overlap, points_in_polygons, project_to_polyline
+from toolchain.geometry import box_corners, boxes_overlap, points_in_polygons, project_to_polyline
 
 DT = 0.1
 DAC_TOLERANCE = 0.3   # m: nuPlan drivable_area_compliance max_violation_threshold

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from toolchain.geometry import wrap_angle
 from toolchain import __version__
 from toolchain.atomic import atomic_file, sha256_file
 from toolchain.logformat import foxglove
@@ -25,7 +26,7 @@ def _f(v: float, nd: int = 4) -> float:
 
 
 def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
+    return float(wrap_angle(a))
 
 
 def safe_name(name: str) -> str:

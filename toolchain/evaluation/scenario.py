@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from toolchain.geometry import wrap_angle
 from toolchain.dataset.features import route_centerline
 from toolchain.evaluation.metrics import SceneAgents
 from toolchain.logformat.reader import DriveLog
@@ -53,7 +54,7 @@ def track_states(track: Track, frames: np.ndarray) -> tuple[np.ndarray, np.ndarr
             w = (fr - f[i - 1]) / (f[i] - f[i - 1])
             a, b = track.state[i - 1], track.state[i]
             st[j] = a + w * (b - a)
-            dh = (b[2] - a[2] + np.pi) % (2 * np.pi) - np.pi
+            dh = wrap_angle(b[2] - a[2])
             st[j, 2] = a[2] + w * dh
             present[j] = True
     return st, present

@@ -30,9 +30,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from toolchain.geometry import wrap_angle
 from toolchain.dataset.features import FeatureConfig, SampleExtractor, from_ego
 from toolchain.errors import InputError
-from toolchain.evaluation.closed_loop import _track, _wrap, initial_steer, run_closed_loop
+from toolchain.evaluation.closed_loop import _track, initial_steer, run_closed_loop
 from toolchain.evaluation.metrics import MetricConfig, displacement_errors, route_progress, score_trajectory, style_statistics
 from toolchain.evaluation.scenario import Scenario, agents_on, route_polyline, tracks
 from toolchain.evaluation.stats import paired_delta, summary
@@ -289,7 +290,7 @@ def run_one_shot(bank, planners: dict, fcfg: FeatureConfig, settings: TierSettin
                         f = e["frame"]
                         e0 = log.ego[f]
                         pw = from_ego(plans[j, :, :2], e0[:2], float(e0[2]))
-                        plan_w = np.column_stack([pw, _wrap(plans[j, :, 2] + e0[2])])
+                        plan_w = np.column_stack([pw, wrap_angle(plans[j, :, 2] + e0[2])])
                         traj = track_plan(e0, plan_w, log.wheelbase, steps)
                         frames = np.arange(f, f + steps + 1)
                         route = route_polyline(log, int(log.t_ns[f]))

@@ -21,7 +21,7 @@ Weights, recomputed at every denoising step from the current estimate:
     E = (w_c E_collision + w_s E_speed) / (w_c + w_s)                                   (IV-C6)
     lambda(t) = 0.3 + 1.2 t / T                                                        (IV-C3)
 
-Where the gradient is applied (our choice, recorded in the README): the paper modifies the score,
+Where the gradient is applied (our choice, recorded in docs/teacher.md): the paper modifies the score,
 s~ = s - lambda(t) grad_{x_t} E. With E evaluated on the denoised estimate x0_hat and the model's
 Jacobian dropped (no backward pass through the network, which the INT8 deployable cannot afford),
 grad_{x_t} E = grad_{x0} E / sqrt(alpha_bar_t), and the induced change of x0_hat is

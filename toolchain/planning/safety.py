@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from toolchain.geometry import box_corners_t
 from toolchain.planning.scene import DT, PREDICTIONS, STANDSTILL_GAP, SceneContext, predict
 
 FALLBACK_KINDS = ("none", "route", "straight")   # PlanOutput.fallback_kind indexes this
@@ -259,16 +260,6 @@ def _offroad_points(q, u, pts, half, left, right, ok, cfg: SafetyConfig) -> torc
     return ~inside.any(-1) & judged
 
 
-def corners(traj: torch.Tensor, length: float, width: float) -> torch.Tensor:
-    """(..., 3) poses -> (..., 4, 2) footprint corners."""
-    c, s = torch.cos(traj[..., 2]), torch.sin(traj[..., 2])
-    out = []
-    for fl, fw in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
-        dx, dy = fl * length / 2, fw * width / 2
-        out.append(torch.stack([traj[..., 0] + c * dx - s * dy, traj[..., 1] + s * dx + c * dy], -1))
-    return torch.stack(out, -2)
-
-
 def offroad_from(traj: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> torch.Tensor:
     """Paths traj (B, K, F, 3) -> (B, K) the arclength at which the ego's footprint first leaves the
     lanes along the path or its straight extension (inf if it never does where the lanes are known;
@@ -287,9 +278,9 @@ def offroad_from(traj: torch.Tensor, ctx: SceneContext, cfg: SafetyConfig) -> to
     s_all = torch.cat([s_wp, s_path[:, :, -1:] + ext_d], -1)                   # (B, K, W + E)
     poses = torch.cat([wp, ext], 2)
     W = poses.shape[2]
-    cq = corners(poses, cfg.ego_length, cfg.ego_width).reshape(B, K * W * 4, 2)
+    cq = box_corners_t(poses, cfg.ego_length, cfg.ego_width).reshape(B, K * W * 4, 2)
     off = offroad_points(cq, ctx, cfg).view(B, K, W, 4).any(-1)
-    now = offroad_points(corners(torch.zeros(B, 1, 3, dtype=traj.dtype, device=traj.device), cfg.ego_length,
+    now = offroad_points(box_corners_t(torch.zeros(B, 1, 3, dtype=traj.dtype, device=traj.device), cfg.ego_length,
                                  cfg.ego_width).reshape(B, 4, 2), ctx, cfg).any(-1)
     first = torch.where(off, s_all, torch.full_like(s_all, float("inf"))).amin(-1)
     return torch.where(now[:, None], torch.full_like(first, float("inf")), first)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.utils._pytree as pytree
+from toolchain.geometry import wrap_angle_t
 
 DT = 0.1  # s between waypoints (10 Hz)
 STYLE_SPEED_FACTOR = (1.1, 1.0, 0.85)  # v_desired / v_limit: aggressive (the paper's 1.1), normal, conservative
@@ -176,7 +177,7 @@ def _route_geometry(batch) -> tuple[torch.Tensor, torch.Tensor]:
     B, L, P, _ = c.shape
     d = c[:, :, 1:] - c[:, :, :-1]
     ang = torch.atan2(d[..., 1], d[..., 0])
-    dang = torch.remainder(ang[:, :, 1:] - ang[:, :, :-1] + torch.pi, 2 * torch.pi) - torch.pi
+    dang = wrap_angle_t(ang[:, :, 1:] - ang[:, :, :-1])
     ds = d.norm(dim=-1)[:, :, 1:].clamp(min=0.5)
     kappa = (dang / ds).abs()                      # (B, L, P-2)
     ahead = (c[:, :, 1:-1, 0] > 0) & (c[:, :, 1:-1].norm(dim=-1) < 60)

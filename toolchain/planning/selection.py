@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from toolchain.geometry import wrap_angle_t
 from toolchain.planning.guidance import gauss, speeds
 from toolchain.planning.safety import (SafetyConfig, agent_conflict, agent_distances, arclength, fallback_stop,
                                        offroad_from, red_line_crossed, retime, speed_profiles)
@@ -68,10 +69,6 @@ class SelectionConfig:
         return d
 
 
-def _wrap(a: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(a + torch.pi, 2 * torch.pi) - torch.pi
-
-
 def make_feasible(x: torch.Tensor, v0: torch.Tensor, lim: FeasibilityLimits) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """x (M, F, 2), v0 (M,) -> (corrected (M, F, 3) with heading, valid (M,), correction (M,) metres)."""
     M, F, _ = x.shape
@@ -98,7 +95,7 @@ def make_feasible(x: torch.Tensor, v0: torch.Tensor, lim: FeasibilityLimits) -> 
     ths = []
     for mk, hk, lk in zip(moving.unbind(1), raw_heading.unbind(1), turn.unbind(1)):
         target = torch.where(mk, hk, th)
-        th = th + _wrap(target - th).clamp(min=-lk, max=lk)
+        th = th + wrap_angle_t(target - th).clamp(min=-lk, max=lk)
         ths.append(th)
     heading = torch.stack(ths, 1)
     step = torch.stack([step_len * torch.cos(heading), step_len * torch.sin(heading)], -1)

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from toolchain.geometry import wrap_angle
 from toolchain.logformat.topics import MAX_OBJECTS
 from toolchain.synth.traffic import MoverView
 
 BASE_CONF = {"vehicle": 0.93, "cyclist": 0.86, "pedestrian": 0.82, "static_obstacle": 0.86}
 
 
-def wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+wrap = wrap_angle
 
 
 class Perception:

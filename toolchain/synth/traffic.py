@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from toolchain.evaluation.geometry import box_corners, boxes_overlap
+from toolchain.geometry import box_corners, boxes_overlap
 from toolchain.synth.config import DriverParams, background_driver
 from toolchain.synth.geometry import DS
 from toolchain.synth.scenes import Scene
@@ -919,5 +919,5 @@ class TrafficSim:
 
 def rects_overlap(a, b) -> bool:
     """Two oriented rectangles given as (x, y, heading, length, width) overlap: the separating-axis
-    test of toolchain.evaluation.geometry (the one implementation) on their corners."""
+    test of toolchain.geometry (the one implementation) on their corners."""
     return bool(boxes_overlap(box_corners(*a), box_corners(*b)))

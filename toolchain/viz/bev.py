@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from toolchain.atomic import atomic_file
-from toolchain.evaluation.geometry import box_corners
+from toolchain.geometry import box_corners
 from toolchain.viz.scene import BevScene
 
 # BGR

@@ -1,9 +1,22 @@
-"""Vectorised geometry for the metrics: oriented boxes, separating-axis overlap, point in polygon,
-projection onto a polyline."""
+"""Planar geometry, one copy of each fact: angle wrapping, oriented boxes (corners, separating-axis
+overlap), point in polygon, polylines (arclength, projection). NumPy for the simulator, the
+dataset and the metrics; the torch twins (`*_t`) for the planner's batched tensors, side by side so
+the two cannot drift (tests/test_geometry.py checks each pair against the other)."""
 
 from __future__ import annotations
 
 import numpy as np
+import torch
+
+
+def wrap_angle(a):
+    """Angles (rad, scalar or array) -> the same angles in [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def wrap_angle_t(a: torch.Tensor) -> torch.Tensor:
+    """wrap_angle for tensors (any dtype and device)."""
+    return torch.remainder(a + torch.pi, 2 * torch.pi) - torch.pi
 
 
 def box_corners(x, y, h, length, width) -> np.ndarray:
@@ -14,6 +27,16 @@ def box_corners(x, y, h, length, width) -> np.ndarray:
     dy = np.stack([width, -width, -width, width], -1) / 2
     return np.stack([x[..., None] + c[..., None] * dx - s[..., None] * dy,
                      y[..., None] + s[..., None] * dx + c[..., None] * dy], -1)
+
+
+def box_corners_t(pose: torch.Tensor, length: float, width: float) -> torch.Tensor:
+    """box_corners for tensors: (..., 3) poses x, y, heading -> (..., 4, 2) corners, same order."""
+    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+    out = []
+    for fl, fw in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
+        dx, dy = fl * length / 2, fw * width / 2
+        out.append(torch.stack([pose[..., 0] + c * dx - s * dy, pose[..., 1] + s * dx + c * dy], -1))
+    return torch.stack(out, -2)
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
