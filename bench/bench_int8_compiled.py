@@ -1,5 +1,5 @@
 """INT8 vs FP32 denoiser step in the same compiled graph, at the default student's widths and the
-paper preset's (results in the README):
+paper preset's (results on docs/results.md):
 
     python bench/bench_int8_compiled.py --artifact runs/default/deployable
 

@@ -1,4 +1,4 @@
-"""The deployable's planning call, eager vs compiled, side by side in one run (results in the README):
+"""The deployable's planning call, eager vs compiled, side by side in one run (results on docs/results.md):
 
     python bench/bench_planning.py --artifact runs/default/deployable --teacher runs/default/stages/teacher/out/model
 

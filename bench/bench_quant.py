@@ -1,4 +1,4 @@
-"""INT8 deployable vs FP32 on this CPU, side by side in one run (results in the README):
+"""INT8 deployable vs FP32 on this CPU, side by side in one run (results on docs/results.md):
 
     python bench/bench_quant.py --artifact runs/default/deployable --student runs/default/stages/distill/out/model \
         --teacher runs/default/stages/teacher/out/model
@@ -6,7 +6,7 @@
 1. One denoiser step (K = 16 candidates, 1 and 16 scenes): the FP32 student as trained; the FP32
    deployable graph (the same restructured step, every layer FP32: what the restructuring alone
    buys); the deployable with real INT8 kernels (torch._int_mm; FP16 layers run FP32 arithmetic on
-   their FP16 weights, see the README); and its bit-exact emulation. Runs alternate so machine noise
+   their FP16 weights, see docs/quantization.md); and its bit-exact emulation. Runs alternate so machine noise
    hits all alike; ratios are of medians.
 2. One whole planning call for one scene (encoder once + 15 DDIM steps with guidance + selection):
    the deployable, the FP32 student with DDIM-15, and the teacher with DDPM-1000.

@@ -1,5 +1,5 @@
-"""Teacher vs student planning latency on this machine, side by side in one run (results in the
-README):
+"""Teacher vs student planning latency on this machine, side by side in one run (results on
+docs/results.md):
 
     python bench/bench_student.py --teacher runs/default/stages/teacher/out/model --student runs/default/stages/distill/out/model
 

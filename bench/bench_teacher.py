@@ -1,4 +1,4 @@
-"""Benchmarks of the teacher (results in the README):
+"""Benchmarks of the teacher (results on docs/results.md):
 
     python bench/bench_teacher.py train   [--data DIR]           training samples/s per preset
     python bench/bench_teacher.py plan    [--model DIR] [--data DIR]  DDPM-1000 vs DDIM-15 latency, side by side

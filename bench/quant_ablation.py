@@ -1,4 +1,4 @@
-"""Calibration choices side by side (the design notes' table): for each variant, calibrate the
+"""Calibration choices side by side (docs/quantization.md, design choices): for each variant, calibrate the
 default policy (all 22 denoiser-block layers INT8, no sensitivity fallback), then report the
 relative error of eps against the FP32 student at four DDIM steps and the selected plan's ADE on
 val scenes under the same noise.

@@ -1,4 +1,4 @@
-"""What the teacher does on held-out scenes (the numbers in the README's teacher section):
+"""What the teacher does on held-out scenes (docs/teacher.md; numbers on docs/results.md):
 
     python bench/teacher_report.py --model runs/teacher-default/model [--data DIR] [--scenes 240]
 

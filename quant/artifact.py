@@ -30,7 +30,7 @@ The deployable's own loader reads the safetensors and the manifest; the .pt2 pro
 TensorRT-class runtime on the target (they are hashed like every file, and checked at export).
 CPU RUNTIME (sddt export, then cached) the planning call compiled for this host: an AOTInductor
                                     package of the planner's four stages with a dynamic scene count,
-                                    in ~/.cache/sddt/runtime/<artifact digest>-<modes>-<torch>-<ISA>/
+                                    in ~/.cache/sddt/runtime/<artifact digest>-<modes>-code<digest>-<torch>-<ISA>/
                                     with its SHA-256 in runtime.json (verified on every load). Host
                                     machine code, so not part of the portable artifact.
 """

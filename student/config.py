@@ -24,7 +24,7 @@ class DistillConfig:
     w_eps_true: float = 0.5       # ||eps_s - eps||^2, the ground-truth epsilon loss (L_diff)
     w_feat_encoder: float = 0.1   # z_style through a learned projection, relative squared error
     w_feat_denoiser: float = 0.1  # denoiser block outputs through learned projections, relative
-    w_traj: float = 0.5           # student DDIM-N plan vs the teacher's 1000-step plan (reference set)
+    w_traj: float = 0.5           # student DDIM-N plan vs the teacher's deterministic plan (traj_teacher_steps; reference set)
     # timesteps: a share drawn from the deployable's DDIM timesteps, the rest uniform on [0, T)
     ddim_share: float = 0.5
     ddim_steps: int = 15

@@ -8,7 +8,7 @@ epsilons compare directly):
   learned linear projections to the teacher's width, each as a relative squared error
   sum ||P h_s - h_t||^2 / sum ||h_t||^2 (zero when they agree, scale-free);
 - trajectories (every `traj_every` steps): the student's DDIM-N denoising unrolled with gradients
-  from the same x_T as the teacher's cached 1000-step deterministic pass, on a reference set of
+  from the same x_T as the teacher's cached deterministic pass (`traj_teacher_steps`: its DDIM-15 or its 1000 steps), on a reference set of
   train scenes; MSE of the two x_0 in model space.
 Timesteps: a share `ddim_share` of the draws is one of the deployable's DDIM timesteps (uniform
 over them), the rest uniform on [0, T), so every timestep keeps coverage.
@@ -131,7 +131,7 @@ class Pool:
     blocks: torch.Tensor       # (P, R, nb, tokens, D_t) float16
     traj_sample: torch.Tensor  # (S,) train-sample indices of the reference set
     traj_xT: torch.Tensor      # (S, F, 2)
-    traj_x0: torch.Tensor      # (S, F, 2) the teacher's 1000-step deterministic result
+    traj_x0: torch.Tensor      # (S, F, 2) the teacher's deterministic result (traj_teacher_steps steps)
 
     def tensors(self) -> dict[str, torch.Tensor]:
         return dict(self.__dict__)

@@ -23,7 +23,7 @@ Tokens (B = batch, A = N + 1 participants with the ego as participant 0, T = his
    tokens; the learnable style embedding e_S is added to every token; a transformer over all
    scene tokens gives z_style (B, L_feat, D) with L_feat = A + L + G + 2.
    (The paper's L_feat = N * T_pred keeps a time axis; we pool time before the scene fusion so the
-   denoiser's cross-attention stays affordable. Recorded in the README's design notes.)
+   denoiser's cross-attention stays affordable. Recorded in docs/teacher.md, design choices.)
 """
 
 from __future__ import annotations

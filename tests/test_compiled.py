@@ -52,7 +52,7 @@ def _close(a, b, exact: bool):
     a quantized layer's input to the last float32 bit differently (fused reductions); where a value
     lies on a rounding boundary one integer flips, which on this tiny, barely trained model moves a
     plan by up to ~5 cm (measured). A wrong graph moves plans by metres (a stride bug: 60 m). The
-    default deployable: 8e-5 m largest over 64 val scenes (README)."""
+    default deployable stays far below the 1e-3 m bound (docs/results.md)."""
     assert torch.equal(a.choice, b.choice) and torch.equal(a.fallback, b.fallback)
     per_scene = (a.plan - b.plan).abs().flatten(1).amax(1)
     if exact:

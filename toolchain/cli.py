@@ -936,7 +936,7 @@ def _add_validate(sub) -> None:
     v.add_argument("--max-scenes", type=_positive(int), default=None,
                    help="the one-shot tier's budget: its first N entries in bank order (default all)")
     v.add_argument("--gates", default=None, metavar="PROFILE|FILE",
-                   help="the gates profile (default, release) or TOML file whose fidelity gates the tiers stop on: each tier is "
+                   help="the gates profile (default, release, smoke) or TOML file whose fidelity gates the tiers stop on: each tier is "
                         "looked at after blocks of chunks and stops once its gates are resolved (group-sequential, [sequential] "
                         "in the file); default: the default profile")
     v.add_argument("--chunk", type=_positive(int), default=32, help="scenes per planner batch and per unit of sharded work (default 32)")
@@ -944,7 +944,7 @@ def _add_validate(sub) -> None:
     common(v)
     v.set_defaults(func=cmd_validate)
 
-    pp = sub.add_parser("pipeline", help="the whole chain: data, teacher, distil, quantize, export, validate, gate (cached)",
+    pp = sub.add_parser("pipeline", help="the whole chain: data, teacher, distil, quantize, export, viz, bench, validate, gate (cached)",
                         description="Run data -> teacher -> distil -> quantize -> DDIM-15 export -> validate -> gate into one "
                                     "run directory. Each stage reruns only when its config or an upstream artifact changed; a "
                                     "killed run resumes from the last checkpoint. Exit 0 all gates pass, 1 a gate failed, 2 bad "
@@ -971,7 +971,7 @@ def _add_validate(sub) -> None:
     g.add_argument("--out", type=Path, default=None, help="output directory for gates.json, gates.md, junit.xml")
     g.add_argument("--baseline", type=Path, default=None, help="a stored baseline report: no metric worse than its tolerance")
     g.add_argument("--gates", default=None, metavar="PROFILE|FILE",
-                   help="a gates profile (default, release: toolchain/gates/) or a gates TOML file (default: the default profile)")
+                   help="a gates profile (default, release, smoke: toolchain/gates/) or a gates TOML file (default: the default profile)")
     g.add_argument("--write-baseline", type=Path, default=None, metavar="FILE", help="write REPORT as a new baseline FILE and exit")
     common(g)
     g.set_defaults(func=cmd_gate)
@@ -1061,7 +1061,7 @@ def _add_distill(sub) -> None:
                        description="Train a narrower, shallower SDD Planner from the teacher: epsilon matching to the "
                                    "teacher, the ground-truth epsilon loss, feature distillation (z_style and denoiser "
                                    "blocks through learned projections), timesteps weighted toward the 15 DDIM steps, and "
-                                   "trajectory matching of the student's DDIM-15 to the teacher's 1000-step plans; optionally "
+                                   "trajectory matching of the student's DDIM-15 to the teacher's deterministic plans (its DDIM-15 in the default preset); optionally "
                                    "on-policy rounds ([distill] on_policy_rounds: the student drives closed loop on the "
                                    "train logs and the teacher labels the states it visits). Teacher "
                                    "targets are cached by content. Same machinery as train-teacher: resume, torchrun, "

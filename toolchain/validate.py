@@ -3,9 +3,12 @@ measured on the real execution path, host predicted by the latency model, target
 one report that `sddt gate` reads.
 
 Fidelity: the selected plan of the deployable (its stored DDIM-15, INT8 / FP16) against the
-teacher's (same DDIM steps, same noise, the manifest's K, guidance and selection) on val scenes, ADE / FDE; closed loop on
-the test split, the evaluation's metrics side by side with their deltas (deployable - teacher);
-the style ordering of mean speed (aggressive > normal > conservative) in the deployable's rollouts.
+teacher's (same DDIM steps, same noise, the manifest's K, guidance and selection) on val scenes,
+ADE / FDE (and against the FP32 student, when given); on the benchmark bank (--bank), the
+one-shot and closed-loop tiers with the evaluation's metrics side by side and their paired
+deltas (deployable - teacher), each tier looked at group-sequentially and stopped once the gates
+profile's fidelity gates are resolved; the style ordering of mean planned speed (aggressive >
+normal > conservative) from a paired style sweep (the same scenes and noise under each style).
 Latency: per Table VI stage, one scene, the manifest's K. Host: measured p50 / p90 / p99 on the real path
 (integer kernels; FP16 layers in FP32, see the quantization section), one thread, as thread CPU
 time and wall time, and predicted from a trace of that same path by the op-replay host model and

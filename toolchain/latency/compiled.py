@@ -23,7 +23,7 @@ and AOTI-compiled as the runtime's stages are (leading dimension dynamic), timed
 time. The workloads' package is built once per torch and vector ISA into
 `~/.cache/sddt/host-model/` (a cold build: about 80 s on two cores; never again).
 
-What it does not capture (measured, README): a generated kernel's speed depends on what the
+What it does not capture (docs/latency-and-gates.md; measured on docs/results.md): a generated kernel's speed depends on what the
 compiler made of it far more than on its eager cost: index arithmetic on dynamic shapes
 (integer divisions per element), reductions over small inner dimensions (the x / y pair) and
 denormal exponentials run scalar and cost several times their eager time, while long vectorised
