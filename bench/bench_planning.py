@@ -2,7 +2,7 @@
 
     python bench/bench_planning.py --artifact runs/default/deployable --teacher runs/default/stages/teacher/out/model
 
-One thread (the issue's "one CPU core"), K and DDIM steps from the manifest, guidance on, val
+One thread (one CPU core), K and DDIM steps from the manifest, guidance on, val
 scenes, the same noise for every engine. Engines alternate call by call so machine noise hits all
 alike; medians. Compile time is reported apart: the runtime's build time (cold, recorded when it
 was compiled into the cache) and its load time here (cached). Rows:

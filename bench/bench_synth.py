@@ -3,7 +3,7 @@
     python bench/bench_synth.py [--minutes 60] [--workers N]
 
 Prints one JSON line with the wall time, frames per second and the machine. Results go on
-docs/results.md; the issue's bound is an hour of driving in under 2 minutes on the 2-core machine.
+docs/results.md; the target is an hour of driving in under 2 minutes on the 2-core machine.
 """
 
 from __future__ import annotations

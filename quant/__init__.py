@@ -1,1 +1,1 @@
-"""Precision policy, observers, calibration and INT8/FP16 modules. Built in the quantization issue (#6)."""
+"""Precision policy, observers, calibration and INT8/FP16 modules."""

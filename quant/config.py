@@ -15,7 +15,7 @@ LAYER_KINDS = ("attn_in", "context", "attn_out", "ff_in", "ff_hidden", "ada", "o
 
 @dataclass(frozen=True)
 class QuantConfig:
-    calib_scenes: int = 128          # train-split scenes the calibration plans (issue: at least 128)
+    calib_scenes: int = 128          # train-split scenes the calibration plans (at least 128 for stable ranges)
     calib_batch: int = 16            # scenes per planning call during calibration
     candidates: int = 16             # K, as deployed
     steps: int | None = None         # DDIM steps; None: the student's deployment timesteps (its checkpoint's

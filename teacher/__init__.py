@@ -1,4 +1,4 @@
 """The SDD Planner network (paper section IV) and its training recipe.
 
-Knows nothing about students or quantization. Built in the teacher issue (#3).
+Knows nothing about students or quantization.
 """

@@ -1,4 +1,4 @@
-"""The deployable's contract (issue #16, faults 2, 5 and 7): one source of truth for the DDIM
+"""The deployable's contract: one source of truth for the DDIM
 timesteps (the student's) and for K / sampler / guidance / selection (the manifest's planner
 section); an artifact is exactly its manifest's files and a NaN / deep manifest is bad input; the
 manifest digest is a function of the inputs; commands find the dataset through what a checkpoint

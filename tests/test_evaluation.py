@@ -228,7 +228,7 @@ def test_tables_on_a_tiny_run(dataset_dir):
         assert "| NC | DAC | TTC | Comf. | EP | SM-PDMS |" in md and "| Score | Collisions | TTC | Drivable | Comfort | Progress |" in md
         rep = res["planners"]["replay"]["overall"]
         # the expert never collides; its footprint can leave the drivable area where the synthetic
-        # expert merges (the fixture's merge scenes: the closing note of issue #4)
+        # expert merges (the fixture's merge scenes)
         assert rep["nc"] == 100.0 and rep["dac"] > 0
         assert rep["pdms"] >= res["planners"]["cv"]["overall"]["pdms"]
         for name in planners:

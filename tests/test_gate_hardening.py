@@ -1,4 +1,4 @@
-"""`sddt gate` fails closed and never crashes on bad input (issue 16, fault 9): every bad gates
+"""`sddt gate` fails closed and never crashes on bad input: every bad gates
 file, report, baseline or output path is exit 2 with one line naming the file, a gate that fails
 is exit 1, and nothing the command reads is touched. Also the other inputs of that fault that
 crashed (exit 3): `--data` a regular file, a dataset manifest or checkpoint.json without the keys

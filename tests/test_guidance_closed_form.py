@@ -1,4 +1,4 @@
-"""Capture-friendly guidance and selection (issue #17): the closed-form energy gradient equals
+"""Capture-friendly guidance and selection: the closed-form energy gradient equals
 autograd's, the new `guide` equals the autograd implementation it replaced (kept below as the
 oracle), the vectorised controlled stop and the hoisted feasibility loop equal the loop versions
 they replaced bit for bit, and guide / make_feasible / select trace into one graph

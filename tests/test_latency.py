@@ -303,7 +303,7 @@ def test_replay_prices_every_op_and_applies_the_glue_per_op(tiny, tmp_path):
     assert b["total_ms"] - a["total_ms"] == pytest.approx(plain * 2.0e-3, rel=1e-3)
     views = sum(1 for o in trace.ops if o.kind == "view")
     assert views > 0 and a["stages"]["denoise"]["replayed"] == a["stages"]["denoise"]["ops"]
-    # the guidance's gradient is closed-form (issue #17): no op of the planning call runs under autograd
+    # the guidance's gradient is closed-form: no op of the planning call runs under autograd
     assert not any(o.autograd for o in trace.ops)
     with pytest.raises(ValueError):
         price_replay(trace, load_profile("orin-agx-64gb-maxn"), table)
@@ -427,7 +427,7 @@ def test_pipeline_validate_key_hashes_the_host_calibration_in_the_run_dir(tmp_pa
     assert _snapshot(shipped_profile_dir()) == before
 
 
-# ---- the compiled path's host model (issue #17) -------------------------------------------------------
+# ---- the compiled path's host model -------------------------------------------------------------------
 COMPILED = "\n[compiled]\n" + "\n".join(f'{k} = {{ value = {v}, source = "hand" }}' for k, v in
                                         (("call_us", 10.0), ("leaf_us", 1.0), ("kernel_us", 2.0), ("gemm_us", -1.0), ("fusion", 0.5)))
 

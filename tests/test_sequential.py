@@ -62,7 +62,7 @@ def test_a_planner_exactly_at_the_bound_passes_at_most_alpha_half_of_the_time():
     p, f, _, _ = _simulate(delta=-0.5, bound=-0.5, reps=reps, scenes=400, looks=10, seed=1)
     se = math.sqrt(0.025 * 0.975 / reps)
     assert p <= 0.025 + 3 * se and f <= 0.025 + 3 * se      # alpha / 2 on each side, whatever the looks
-    assert p <= 0.05                                          # the bound, with room
+    assert p <= 0.05                                          # the design's 5 %, with room
 
 
 def test_looking_without_spending_would_inflate_the_error():

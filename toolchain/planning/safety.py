@@ -27,7 +27,7 @@ leader nor something the fallback stops for.
 Speed-profile variants: every sampled path is re-timed along its own arclength with a constant
 target acceleration (+1 m/s^2 up to the style's benchmark speed, hold speed, and braking at 1 to 5 m/s^2 by default) reached from the ego's
 current acceleration at a bounded jerk, so the K paths become K x (1 + V) candidates that span
-speeds as well as paths (the issue's "candidates that include the safe answer").
+speeds as well as paths, so that the candidates include the safe answer.
 
 Fallback when no candidate is conflict-free: follow the route centreline (the features'
 route_path; a straight line along the ego's heading when the scene has no on-route lane, recorded
