@@ -375,25 +375,18 @@ PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", 
 
 
 def _engine(args, model, meta) -> str:
-    """--engine auto: a deployable on the CPU runs its compiled runtime (aoti), on CUDA torch.compile;
-    a teacher or student checkpoint the eager reference."""
-    from toolchain.compile_cache import default_engine
+    """--engine, resolved by the one rule every command uses (toolchain.compile_cache.resolve_engine)."""
+    from toolchain.compile_cache import resolve_engine
 
-    e = getattr(args, "engine", None) or "auto"
-    if e == "auto":
-        e = default_engine()
-    if e != "auto":
-        return e
-    if meta.get("kind") != "sdd-deployable":
-        return "eager"
-    return "aoti" if next(model.parameters()).device.type == "cpu" else "compile"
+    return resolve_engine(getattr(args, "engine", None), next(model.parameters()).device.type,
+                          deployable=meta.get("kind") == "sdd-deployable")
 
 
 def _planner_from_args(args, model, meta):
-    """A model's planner from --sampler/--steps/--candidates/--guidance/--selection (defaults
-    PLANNER_DEFAULTS, or beside an --artifact its manifest's settings; DDIM steps: a student's
-    deployment steps, else 15); a deployable's from its
-    manifest's planner section alone (_load_deployable has refused any differing option)."""
+    """A teacher or student checkpoint's planner from --sampler/--steps/--candidates/--guidance/
+    --selection (defaults PLANNER_DEFAULTS, or beside an --artifact its manifest's settings; DDIM
+    steps: a student's deployment steps, else 15). A deployable plans from its manifest alone
+    (_deployable_planner)."""
     from toolchain.diffusion.samplers import SamplerSpec
     from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.planning.guidance import GuidanceConfig
@@ -402,22 +395,7 @@ def _planner_from_args(args, model, meta):
     from toolchain.planning.selection import SelectionConfig
 
     if meta.get("kind") == "sdd-deployable":
-
-        from quant.artifact import cpu_runtime, default_planner
-
-        engine = _engine(args, model, meta)
-        try:
-            planner = default_planner(model, meta)
-        except (ValueError, TypeError) as e:
-            raise InputError(None, str(e)) from None
-        if engine == "aoti":
-            if next(model.parameters()).device.type != "cpu":
-                raise InputError(None, "--engine aoti is the CPU runtime; on CUDA use --engine compile")
-            rt, _ = cpu_runtime(meta, model, planner, progress=None if getattr(args, "quiet", False) else
-                                (lambda name: print(f"compiling the deployable's CPU runtime (once per artifact and host): "
-                                                    f"stage {name}", file=sys.stderr, flush=True)))
-            return default_planner(model, meta, engine="aoti", runtime=rt)
-        return default_planner(model, meta, engine=engine) if engine != "eager" else planner
+        raise RuntimeError("a deployable plans from its manifest (_deployable_planner), not from options")
     defaults = getattr(args, "planner_defaults", None) or PLANNER_DEFAULTS
     opt = {k: (getattr(args, k, None) if getattr(args, k, None) is not None else v) for k, v in defaults.items()
            if k not in ("steps", "timesteps")}
@@ -455,16 +433,14 @@ def _artifact_defaults(args, artifacts) -> None:
 
 
 def _load_deployable(args, path):
-    """The exported deployable as a planner model. Its manifest's planner section is the one source
-    of the sampler (DDIM over its stored timesteps), K (the static shape of its programs), guidance
-    and selection: an option that asks for something else is refused (exit 2) naming the artifact
-    and the manifest's value; one that repeats the manifest's value is accepted."""
-    from quant.artifact import load_artifact, planner_section
+    """The exported deployable, opened (quant.deployable.Deployable). Its manifest's planner section is
+    the one source of the sampler (DDIM over its stored timesteps), K (the static shape of its
+    programs), guidance and selection: an option that asks for something else is refused (exit 2)
+    naming the artifact and the manifest's value; one that repeats the manifest's value is accepted."""
+    from quant.deployable import Deployable
 
-    device = args.device or "cpu"
-    kernel = args.int8_kernel or ("int" if device == "cpu" else "emulate")
-    model, manifest = load_artifact(path, int8_kernel=kernel, fp16=args.fp16, device=device)
-    p = planner_section(manifest, Path(path) / "manifest.json")
+    dep = Deployable.open(path, device=args.device or "cpu", int8_kernel=args.int8_kernel, fp16=args.fp16)
+    p = dep.planner_section()
     fixed = {"sampler": p["sampler"], "steps": p["steps"], "candidates": p["candidates"], "guidance": p["guidance"],
              "selection": p["selection"], "safety": "on" if p["safety"].enabled else "off"}
     for key, value in fixed.items():
@@ -475,21 +451,27 @@ def _load_deployable(args, path):
                                       f"it samples DDIM over its {p['steps']} stored timesteps" if key in ("sampler", "steps")
                                       else "it was calibrated for it") + "); "
                                    f"drop --{key} {given}")
-    return model, manifest
+    return dep
+
+
+def _deployable_planner(args, dep):
+    """The deployable's planner on --engine (the one resolution rule), its runtime compiled once if needed."""
+    return dep.planner(getattr(args, "engine", None), quiet=getattr(args, "quiet", False))
 
 
 def cmd_plan(args) -> int:
     from toolchain.planning.plan_log import plan_log
 
     if args.artifact is not None:
-        model, meta = _load_deployable(args, args.artifact)
-        info = {"artifact": str(args.artifact), "manifest_sha256": meta["manifest_sha256"]}
+        dep = _load_deployable(args, args.artifact)
+        meta, planner = dep.manifest, _deployable_planner(args, dep)
+        info = {"artifact": str(args.artifact), "manifest_sha256": dep.digest}
     else:
         from teacher.train import load_model
 
         model, meta = load_model(args.model, device=args.device or "cpu")
+        planner = _planner_from_args(args, model, meta)
         info = {"model": str(args.model)}
-    planner = _planner_from_args(args, model, meta)
     s = plan_log(planner, meta["features"], args.log, args.out, args.style, seed=args.seed, every=args.every,
                  quiet=args.quiet, model_info=info)
     _emit(args, s, f"planned {s['frames']} frames of {s['log']} ({s['style']}, {s['sampler']}) -> {s['out']}; "
@@ -513,10 +495,10 @@ def cmd_viz(args) -> int:
         metas.append(meta)
         info.append(f"{name}: `{path}`")
     if args.artifact is not None:
-        model, meta = _load_deployable(args, args.artifact)
-        planners["deployable"] = _planner_from_args(args, model, meta)
-        metas.append(meta)
-        info.append(f"deployable: `{args.artifact}` (manifest {meta['manifest_sha256'][:12]})")
+        dep = _load_deployable(args, args.artifact)
+        planners["deployable"] = _deployable_planner(args, dep)
+        metas.append(dep.manifest)
+        info.append(f"deployable: `{args.artifact}` (manifest {dep.digest[:12]})")
     if not planners:
         raise InputError(None, "give at least one of --model, --student, --artifact")
     if any(m["features"] != metas[0]["features"] for m in metas):
@@ -556,13 +538,11 @@ def cmd_evaluate(args) -> int:
 
             notes = []
             for path in (args.model or []) + (args.artifact or []):
-                if path in (args.artifact or []):
-                    model, meta = _load_deployable(args, path)
-                else:
-                    model, meta = load_model(path, device=args.device or "cpu")
+                dep = _load_deployable(args, path) if path in (args.artifact or []) else None
+                model, meta = (dep.model, dep.manifest) if dep is not None else load_model(path, device=args.device or "cpu")
                 if args.kappa is not None or args.gamma is not None:
                     _override_attention(model, args.kappa, args.gamma)
-                planner = _planner_from_args(args, model, meta)
+                planner = _deployable_planner(args, dep) if dep is not None else _planner_from_args(args, model, meta)
                 spec = f"{planner.cfg.sampler.kind.upper()}-{len(planner.make_sampler().timesteps)}"
                 who = meta["kind"].replace("sdd-", "").replace("deployable", "deployable INT8/FP16")
                 label = f"{who} {spec}"

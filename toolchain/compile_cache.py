@@ -92,3 +92,27 @@ def default_engine() -> str:
         from toolchain.errors import InputError
         raise InputError(None, f"SDDT_ENGINE must be auto, eager, compile or aoti, got {e!r}")
     return e
+
+
+ENGINES = ("auto", "eager", "compile", "aoti")
+
+
+def resolve_engine(requested: str | None, device: str, deployable: bool) -> str:
+    """The one rule for how a planner runs, for every command. `auto` (or None): $SDDT_ENGINE when
+    set, else a deployable's compiled runtime on the CPU (aoti) and torch.compile on CUDA, a teacher
+    or student checkpoint eager (the reference). aoti is a deployable's CPU runtime: asked for on
+    CUDA or for a checkpoint it is refused (one line, exit 2)."""
+    from toolchain.errors import InputError
+
+    e = requested or "auto"
+    if e not in ENGINES:
+        raise InputError(None, f"unknown engine {e!r} (choose from {', '.join(ENGINES)})")
+    if e == "auto":
+        e = default_engine()
+    if e == "auto":
+        e = ("aoti" if device == "cpu" else "compile") if deployable else "eager"
+    if e == "aoti" and not deployable:
+        raise InputError(None, "--engine aoti runs a deployable's compiled runtime; a checkpoint plans eager or with --engine compile")
+    if e == "aoti" and device != "cpu":
+        raise InputError(None, "--engine aoti is the CPU runtime; on CUDA use --engine compile")
+    return e

@@ -188,18 +188,18 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
              closed_loop_scenarios: int | None = None, chunk: int = 32, quiet: bool = False, seed: int = 0,
              host_profile: str | Path | None = None, engine: str = "auto", gates: str | Path | None = None,
              max_scenes: int | None = None) -> dict | None:
-    """engine: how the deployable plans for fidelity (auto: its compiled CPU runtime on the CPU,
-    built once per artifact and host and cached, else eager; eager: the reference). `bank`: the
+    """engine: how the deployable plans for fidelity (toolchain.compile_cache.resolve_engine, the
+    rule every command uses: auto is its compiled CPU runtime on the CPU, built once per artifact
+    and host and cached, torch.compile on CUDA; eager: the reference). `bank`: the
     benchmark bank the fidelity tiers run on (`tiers`; without a bank, none: their gates fail
     closed). `gates`: the gates profile or file whose fidelity gates the tiers stop on (its
     [sequential] design; default: the `default` profile); `max_scenes`: the one-shot tier's budget
     (entries in bank order; default all). Under torchrun the tiers are sharded across the ranks;
     rank 0 does the rest and writes the report (other ranks return None)."""
-    from quant.artifact import artifact_dataset, cpu_runtime, default_planner, load_artifact, planner_config
+    from quant.deployable import Deployable
     from quant.calibrate import ade_fde, plan_scenes
     from teacher.train import load_model
     from toolchain.dataset.loader import DriveDataset
-    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.planning.planner import Planner
 
     t0 = time.perf_counter()
@@ -223,33 +223,24 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
         budgets = tier_budgets(bk, tiers, closed_loop_scenarios, max_scenes, chunk, gates_doc)
     if student_path is not None:
         load_model(student_path, kinds=("sdd-student",))
-    deploy, manifest = load_artifact(artifact, int8_kernel="int", fp16="emulate")
+    dep = Deployable.open(artifact, int8_kernel="int", fp16="emulate")
+    deploy, manifest = dep.model, dep.manifest
     deploy.state.count_calls = False
     teacher, tmeta = load_model(teacher_path, kinds=("sdd-teacher",))
     if tmeta["normalization"] != manifest["normalization"]:
         raise InputError(teacher_path, "the teacher's normalisation statistics differ from the artifact's: not its teacher")
     if data_dir is None:                               # the dataset the artifact records, verified by its content hash
-        data_dir = artifact_dataset(artifact, manifest)
+        data_dir = dep.dataset()
     _check_splits(data_dir, manifest["features"])
     if bk is not None:
         _check_held_out(bk, data_dir)
-    schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
     # K, sampler, guidance and selection: the manifest's planner section (K is the programs' static shape)
-    pcfg = planner_config(manifest, Path(artifact) / "manifest.json")
+    schedule, pcfg = dep.schedule, dep.config
     K = pcfg.num_candidates
     val = DriveDataset(data_dir, "val")
     idx = np.unique(np.linspace(0, len(val) - 1, min(scenes, len(val))).astype(np.int64))
-    if engine == "auto":
-        from toolchain.compile_cache import default_engine
-
-        engine = default_engine()
-    if engine == "auto":
-        engine = "aoti" if next(deploy.parameters()).device.type == "cpu" else "eager"
-    if engine == "aoti":
-        rt, _ = cpu_runtime(manifest, deploy, default_planner(deploy, manifest))
-        dplanner = default_planner(deploy, manifest, engine="aoti", runtime=rt)
-    else:
-        dplanner = default_planner(deploy, manifest, engine=engine)
+    engine = dep.engine(engine)
+    dplanner = dep.planner(engine)
     fidelity: dict = {"engine": engine}
     figures: list = []
     out = Path(out)
@@ -278,7 +269,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     # latency
     host = validate_host_profile(host_profile, out)     # --host-profile, else calibrated into OUT/host.toml
     batch = val.gather(idx[:1])
-    deploy_rt, _ = load_artifact(artifact, int8_kernel="int", fp16="fp32")
+    deploy_rt = Deployable.open(artifact, int8_kernel="int", fp16="fp32").model
     deploy_rt.state.count_calls = False
     # the deployable eagerly (against op replay: `deployable`, the key baselines compare) and, when it
     # plans through its compiled runtime and the host profile has the compiled-path model, as it plans

@@ -542,9 +542,8 @@ def cache_key(planner_digest: str, bank_digest: str, tier: str, settings: TierSe
     from toolchain.compile_cache import code_digest
 
     root = Path(__file__).resolve().parent.parent
-    files = [root / "evaluation" / f for f in ("tiers.py", "closed_loop.py", "metrics.py", "scenario.py", "baselines.py", "geometry.py",
-                                                "bank.py")]
-    files += [root / "dataset" / "features.py", root / "logformat" / "reader.py"]     # the planner's inputs
+    files = [root / "evaluation" / f for f in ("tiers.py", "closed_loop.py", "metrics.py", "scenario.py", "baselines.py", "bank.py")]
+    files += [root / "geometry.py", root / "dataset" / "features.py", root / "logformat" / "reader.py"]     # geometry; the planner's inputs
     code = hashlib.sha256(b"".join(f.read_bytes() for f in files)).hexdigest()[:12]
     st = settings.key()
     if tier == "one_shot":               # what the one-shot results do not depend on

@@ -16,7 +16,6 @@ from pathlib import Path
 from toolchain.errors import InputError
 
 PRESETS = ("smoke", "default", "quality", "paper")
-STAGES = ("data", "teacher", "distill", "quantize", "export", "viz", "bench", "validate", "gate")
 
 
 def _items(d: dict | None) -> tuple:
@@ -37,6 +36,10 @@ class DataStage:
     split_seed: int = 0
     workers: int = 2                  # process count: not part of the cache key (it does not change the data)
 
+    NAME = "data"
+    READS = ()            # the stages whose outputs it reads (their digests enter its key)
+    VERSION = 1                # bump when the stage's code changes what it writes: old cache entries rerun
+    NESTED = ()            # sub-tables merged key by key
     RUNTIME = ("workers",)
 
 
@@ -49,6 +52,10 @@ class TeacherStage:
     train: tuple = ()                 # [teacher.train] overrides
     device: str | None = None
 
+    NAME = "teacher"
+    READS = ('data',)
+    VERSION = 1
+    NESTED = ('model', 'train')
     RUNTIME = ("device",)
 
 
@@ -64,6 +71,10 @@ class DistillStage:
     report_ddpm: bool = False         # the report's DDPM-1000 teacher plans (minutes on a CPU)
     device: str | None = None
 
+    NAME = "distill"
+    READS = ('data', 'teacher')
+    VERSION = 1
+    NESTED = ('student', 'train', 'distill')
     RUNTIME = ("device",)
 
 
@@ -72,12 +83,20 @@ class QuantizeStage:
     """Post-training INT8 / FP16 (`sddt quantize`): the keys of quant.config.QuantConfig."""
     quantize: tuple = ()
 
+    NAME = "quantize"
+    READS = ('data', 'distill')
+    VERSION = 1
+    NESTED = ('quantize',)
     RUNTIME = ()
 
 
 @dataclass(frozen=True)
 class ExportStage:
     """Package the DDIM-15 deployable (`sddt export`)."""
+    NAME = "export"
+    READS = ('quantize',)
+    VERSION = 1
+    NESTED = ()
     RUNTIME = ()
 
 
@@ -91,6 +110,10 @@ class VizStage:
     seed: int = 0
     enabled: bool = True
 
+    NAME = "viz"
+    READS = ('data', 'teacher', 'distill', 'export')
+    VERSION = 1
+    NESTED = ()
     RUNTIME = ()
 
 
@@ -104,6 +127,10 @@ class BenchStage:
     closed_loop: int = -1             # closed-loop windows listed; -1: the preset's
     workers: int = 2
 
+    NAME = "bench"
+    READS = ()
+    VERSION = 2
+    NESTED = ()
     RUNTIME = ("workers",)
 
 
@@ -133,6 +160,10 @@ class ValidateStage:
     # held-out workloads cost an ~80 s AOTI build once per torch and CPU (cached in ~/.cache/sddt)
     host_compiled: bool = True
 
+    NAME = "validate"
+    READS = ('data', 'teacher', 'distill', 'export', 'bench')
+    VERSION = 4
+    NESTED = ()
     RUNTIME = ()
 
 
@@ -143,12 +174,21 @@ class GateStage:
     gates: str = ""
     baseline: str = ""
 
+    NAME = "gate"
+    READS = ('validate',)
+    VERSION = 1
+    NESTED = ()
     RUNTIME = ()
 
 
-STAGE_CLASSES = {"data": DataStage, "teacher": TeacherStage, "distill": DistillStage, "quantize": QuantizeStage,
-                 "export": ExportStage, "viz": VizStage, "bench": BenchStage, "validate": ValidateStage, "gate": GateStage}
-NESTED = {"teacher": ("model", "train"), "distill": ("student", "train", "distill"), "quantize": ("quantize",)}
+# The stage table, in run order: each stage's config class carries its name, what it reads, its code
+# version and its nested tables; everything else (the names, the dependency graph, the cache keys'
+# versions, the runners in toolchain/pipeline/run.py) is read from here.
+STAGE_CONFIGS = (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, VizStage, BenchStage, ValidateStage, GateStage)
+STAGES = tuple(c.NAME for c in STAGE_CONFIGS)
+STAGE_CLASSES = {c.NAME: c for c in STAGE_CONFIGS}
+for _c in STAGE_CONFIGS:   # a stage reads only stages before it
+    assert all(STAGES.index(u) < STAGES.index(_c.NAME) for u in _c.READS), _c.NAME
 
 
 def key_dict(cfg) -> dict:
@@ -202,7 +242,7 @@ def _merge(base: dict, over: dict, where: str) -> dict:
             raise InputError(where, f"[{k}] must be a table")
         cur = out.setdefault(k, {})
         for kk, vv in v.items():
-            if kk in NESTED.get(k, ()) and isinstance(vv, dict):
+            if kk in STAGE_CLASSES[k].NESTED and isinstance(vv, dict):
                 cur[kk] = dict(cur.get(kk, {}), **vv)
             else:
                 cur[kk] = vv
@@ -217,7 +257,7 @@ def _build(doc: dict, preset: str, sources: tuple, where: str) -> PipelineConfig
         unknown = set(d) - names
         if unknown:
             raise InputError(where, f"[{name}] unknown keys {sorted(unknown)} (known: {', '.join(sorted(names)) or 'none'})")
-        for k in NESTED.get(name, ()):
+        for k in cls.NESTED:
             if k in d:
                 if not isinstance(d[k], dict):
                     raise InputError(where, f"[{name}.{k}] must be a table")

@@ -52,24 +52,19 @@ from toolchain import __version__
 from toolchain.atomic import atomic_file, finite, sha256_file, write_json
 from toolchain.errors import InputError
 from toolchain.gitrev import git_commit
-from toolchain.pipeline.config import STAGES, PipelineConfig, key_dict
-
-# bump a stage's version when its code changes what it writes: old cache entries then rerun
-STAGE_VERSION = {"data": 1, "teacher": 1, "distill": 1, "quantize": 1, "export": 1, "viz": 1, "bench": 2, "validate": 4, "gate": 1}
-UPSTREAM = {"data": (), "teacher": ("data",), "distill": ("data", "teacher"), "quantize": ("data", "distill"),
-            "export": ("quantize",), "viz": ("data", "teacher", "distill", "export"), "bench": (), "validate": ("data", "teacher", "distill", "export", "bench"),
-            "gate": ("validate",)}
+from toolchain.pipeline import config as pc
+from toolchain.pipeline.config import STAGE_CLASSES, STAGES, PipelineConfig, key_dict
 
 
 def ancestors(stage: str) -> set[str]:
     """Every stage whose output `stage` reads, directly or through another stage (`--only` needs
     these complete, and only these: `--only bench` runs on a run directory with just its own inputs)."""
-    out, todo = set(), list(UPSTREAM[stage])
+    out, todo = set(), list(STAGE_CLASSES[stage].READS)
     while todo:
         s = todo.pop()
         if s not in out:
             out.add(s)
-            todo.extend(UPSTREAM[s])
+            todo.extend(STAGE_CLASSES[s].READS)
     return out
 
 
@@ -102,8 +97,12 @@ def _canon(obj) -> str:
 # ---- the stages ---------------------------------------------------------------------------------------
 class Stage(abc.ABC):
     """One pipeline stage: reads upstream artifacts (paths), writes its own into `out`."""
-    name = ""
+    config: type = type(None)        # its config class in the stage table (toolchain/pipeline/config.py)
     resumable = False
+
+    @property
+    def name(self) -> str:
+        return self.config.NAME
 
     def __init__(self, run: "Pipeline"):
         self.run = run
@@ -127,7 +126,7 @@ class Stage(abc.ABC):
 
 
 class DataStage(Stage):
-    name = "data"
+    config = pc.DataStage
 
     def artifact_paths(self):
         return [self.out / "dataset"] + sorted((self.out / "logs").glob("*.mcap"))
@@ -179,7 +178,7 @@ def _teacher_cfg(c):
 
 
 class TeacherStage(Stage):
-    name = "teacher"
+    config = pc.TeacherStage
     resumable = True
 
     def artifact_paths(self):
@@ -214,7 +213,7 @@ def _distill_cfg(c):
 
 
 class DistillStage(Stage):
-    name = "distill"
+    config = pc.DistillStage
     resumable = True
 
     def artifact_paths(self):
@@ -251,7 +250,7 @@ class DistillStage(Stage):
 
 
 class QuantizeStage(Stage):
-    name = "quantize"
+    config = pc.QuantizeStage
 
     def _qcfg(self):
         from quant.config import QuantConfig
@@ -275,7 +274,7 @@ class QuantizeStage(Stage):
 
 
 class ExportStage(Stage):
-    name = "export"
+    config = pc.ExportStage
 
     def execute(self, quiet):
         from quant.artifact import export
@@ -287,7 +286,7 @@ class ExportStage(Stage):
 
 
 class VizStage(Stage):
-    name = "viz"
+    config = pc.VizStage
 
     def resolved(self):
         from toolchain.logformat.topics import STYLES
@@ -311,10 +310,9 @@ class VizStage(Stage):
         return logs / (test[0] if test else m["sources"][0]["file"])
 
     def execute(self, quiet):
-        from quant.artifact import load_artifact, planner_config
+        from quant.deployable import Deployable
         from teacher.train import load_model
         from toolchain.atomic import atomic_dir
-        from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
         from toolchain.planning.planner import Planner
         from toolchain.viz.run import viz
 
@@ -324,11 +322,10 @@ class VizStage(Stage):
             return {"enabled": False}
         teacher, tmeta = load_model(self.path("teacher", "model"), kinds=("sdd-teacher",))
         student, _ = load_model(self.path("distill", "model"), kinds=("sdd-student",))
-        deploy, manifest = load_artifact(self.path("export"), int8_kernel="int", fp16="emulate")
-        schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
-        pcfg = planner_config(manifest, self.path("export", "manifest.json"))   # all three as the deployable plans
+        dep = Deployable.open(self.path("export"), int8_kernel="int", fp16="emulate")
+        manifest, schedule, pcfg = dep.manifest, dep.schedule, dep.config    # all three as the deployable plans
         planners = {"teacher": Planner(teacher, schedule, pcfg), "student": Planner(student, schedule, pcfg),
-                    "deployable": Planner(deploy, schedule, pcfg)}
+                    "deployable": dep.planner("eager")}
         log = self._log()
         with atomic_dir(self.out) as tmp:
             s = viz(log, tmp, planners, tmeta["features"], style=c.style, every=c.every, seed=c.seed, quiet=quiet,
@@ -339,7 +336,7 @@ class VizStage(Stage):
 
 
 class BenchStage(Stage):
-    name = "bench"
+    config = pc.BenchStage
 
     def _config(self):
         from dataclasses import replace
@@ -382,7 +379,7 @@ def stopping_rules(gates: dict) -> dict:
 
 
 class ValidateStage(Stage):
-    name = "validate"
+    config = pc.ValidateStage
 
     def host_profile(self) -> Path:
         """The host profile file: [validate] host_profile if set, else this machine calibrated once
@@ -477,7 +474,7 @@ class ValidateStage(Stage):
 
 
 class GateStage(Stage):
-    name = "gate"
+    config = pc.GateStage
 
     def _files(self):
         g = self.cfg.gates or None
@@ -503,8 +500,8 @@ class GateStage(Stage):
         return {"passed": obj["passed"], "failed": obj["failed"], "gates": len(obj["gates"])}
 
 
-STAGE_IMPL = {c.name: c for c in (DataStage, TeacherStage, DistillStage, QuantizeStage, ExportStage, VizStage, BenchStage, ValidateStage,
-                                   GateStage)}
+STAGE_IMPL = {c.config.NAME: c for c in Stage.__subclasses__()}
+assert set(STAGE_IMPL) == set(STAGES), "every stage of the table has one runner"
 
 
 # ---- the runner -----------------------------------------------------------------------------------------
@@ -529,8 +526,8 @@ class Pipeline:
             if e.path is None or e.path.startswith("["):
                 raise InputError(self.where, f"{e.path + ' ' if e.path else ''}{e.message}") from None
             raise
-        body = {"stage": name, "version": STAGE_VERSION[name], "toolchain": __version__, "config": resolved,
-                "inputs": {u: digests[u] for u in UPSTREAM[name]}}
+        body = {"stage": name, "version": STAGE_CLASSES[name].VERSION, "toolchain": __version__, "config": resolved,
+                "inputs": {u: digests[u] for u in STAGE_CLASSES[name].READS}}
         return hashlib.sha256(_canon(body).encode()).hexdigest()
 
     def complete(self, name: str, key: str) -> dict | None:
@@ -566,7 +563,7 @@ class Pipeline:
             if until is not None and i > STAGES.index(until):
                 break
             st = self.stages[name]
-            missing = [u for u in UPSTREAM[name] if u not in digests]
+            missing = [u for u in STAGE_CLASSES[name].READS if u not in digests]
             key = self.key(name, digests) if not missing else None
             rec = self.complete(name, key) if key else None
             skip = only is not None and name != only
