@@ -53,9 +53,11 @@ def test_the_manifest_planner_section_is_the_one_source(art, smoke_run, one_log,
     assert planner_config(m, art).num_candidates == 4
     args = cli.build_parser().parse_args(["plan", "--artifact", str(art), "--log", str(one_log), "--style", "normal",
                                           "--out", str(tmp_path / "p.mcap")])
-    model, meta = cli._load_deployable(args, art)
-    planner = cli._planner_from_args(args, model, meta)
-    assert planner.cfg.num_candidates == 4 and planner.cfg.guidance.mode == p["guidance"]
+    dep = cli._load_deployable(args, art)
+    planner = cli._deployable_planner(args, dep)
+    assert planner.cfg.num_candidates == 4 and planner.cfg.guidance.mode == p["guidance"] and planner.cfg == dep.config
+    with pytest.raises(RuntimeError):          # a deployable never plans from the options
+        cli._planner_from_args(args, dep.model, dep.manifest)
     # a model keeps the CLI defaults
     teacher, tmeta = __import__("teacher.train", fromlist=["load_model"]).load_model(smoke_run[0] / "model")
     assert cli._planner_from_args(args, teacher, tmeta).cfg.num_candidates == 16
@@ -308,3 +310,20 @@ def test_the_hashed_manifest_does_not_name_the_machine(art):
     m = read_manifest(art)
     assert "host" not in m["execution"] and "host" not in json.loads((art / "quantize_report.json").read_text())["execution"]
     assert json.loads((art / RUN_RECORD).read_text())["host"]
+
+
+def test_one_engine_rule_for_every_command(monkeypatch):
+    from toolchain.compile_cache import resolve_engine
+    from toolchain.errors import InputError
+
+    monkeypatch.delenv("SDDT_ENGINE", raising=False)
+    assert resolve_engine("auto", "cpu", deployable=True) == "aoti"
+    assert resolve_engine(None, "cuda", deployable=True) == "compile"
+    assert resolve_engine("auto", "cpu", deployable=False) == "eager"
+    assert resolve_engine("compile", "cpu", deployable=False) == "compile"
+    for bad in (("aoti", "cpu", False), ("aoti", "cuda", True), ("fast", "cpu", True)):
+        with pytest.raises(InputError):
+            resolve_engine(*bad[:2], deployable=bad[2])
+    monkeypatch.setenv("SDDT_ENGINE", "eager")
+    assert resolve_engine("auto", "cpu", deployable=True) == "eager"
+    assert resolve_engine("aoti", "cpu", deployable=True) == "aoti"      # an explicit engine beats the environment
