@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import platform
 import shutil
@@ -630,6 +631,8 @@ def cpu_runtime(manifest: dict, model: DeployModel, planner, build: bool = True,
 
     key = runtime_key(manifest, model)
     d = sddt_cache() / "runtime" / key
+    logging.getLogger(__name__).debug("CPU runtime %s: %s", d, "cached" if (d / RUNTIME_RECORD).is_file() else
+                                      ("absent, building it" if build else "absent"))
     ex = {k: v.repeat_interleave(B_EXAMPLE, 0).to(next(model.parameters()).device)
           for k, v in example_batch(model.cfg).items()}
     if not (d / RUNTIME_RECORD).is_file():

@@ -10,6 +10,7 @@ CPU runtime built once per artifact and host and cached.
 
 from __future__ import annotations
 
+import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,9 @@ from quant.deploy import DeployModel
 from toolchain.compile_cache import resolve_engine
 from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
 from toolchain.planning.planner import Planner, PlannerConfig
+
+
+log = logging.getLogger(__name__)
 
 
 def _compile_note(name: str) -> None:
@@ -43,6 +47,8 @@ class Deployable:
         kernel = int8_kernel or ("int" if device == "cpu" else "emulate")
         model, manifest = load_artifact(path, int8_kernel=kernel, fp16=fp16, device=device)
         schedule = NoiseSchedule(ScheduleConfig(**manifest["schedule"]))
+        log.debug("opened the deployable %s (manifest %s, every file's SHA-256 verified): INT8 kernels %s, FP16 %s, on %s",
+                  path, manifest["manifest_sha256"][:12], kernel, fp16, device)
         return cls(path, manifest, model, schedule, planner_config(manifest, path / "manifest.json"), device)
 
     @property

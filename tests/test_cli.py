@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from toolchain import cli
 
 pytestmark = pytest.mark.integration
 
@@ -184,3 +185,21 @@ def test_quantize_export_then_plan_and_evaluate_the_deployable(smoke_run, datase
     assert "PASS" in g.stdout
     bad = sddt("gate", "--report", tmp_path / "q.toml", "--out", tmp_path / "g3", check=False)
     assert bad.returncode == 2 and "not a JSON report" in bad.stderr
+
+
+def test_verbose_logs_diagnostics_and_quiet_default_logs_none(capsys, monkeypatch):
+    from toolchain.compile_cache import resolve_engine
+
+    monkeypatch.delenv("SDDT_VERBOSE", raising=False)
+    parser = cli.build_parser()
+    assert parser.parse_args(["-v", "profile", "list"]).verbose is True
+    assert parser.parse_args(["gate", "--report", "r.json", "--out", "o", "--verbose"]).verbose is True
+    assert getattr(parser.parse_args(["gate", "--report", "r.json", "--out", "o"]), "verbose", False) is False
+    cli.setup_logging(False)
+    resolve_engine("auto", "cpu", deployable=True)
+    assert "DEBUG" not in capsys.readouterr().err
+    cli.setup_logging(True)
+    resolve_engine("auto", "cpu", deployable=False)
+    assert "sddt DEBUG toolchain.compile_cache: engine: asked auto" in capsys.readouterr().err
+    monkeypatch.delenv("SDDT_VERBOSE", raising=False)
+    cli.setup_logging(False)

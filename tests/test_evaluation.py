@@ -225,7 +225,7 @@ def test_tables_on_a_tiny_run(dataset_dir):
         res = evaluate(planners, dataset_dir, "test", mode=mode, duration=6.0, quiet=True, open_every=20)
         json.dumps(res, allow_nan=True)
         md = markdown(res)
-        assert "| NC | DAC | TTC | Comf. | EP | SM-PDMS |" in md and "| Score | Collisions | TTC | Drivable | Comfort | Progress |" in md
+        assert "| NC | DAC | TTC | Comf. | EP | SM-PDMS |" in md and "| PDMS | Collisions | TTC | Drivable | Comfort | Progress |" in md
         rep = res["planners"]["replay"]["overall"]
         # the expert never collides; its footprint can leave the drivable area where the synthetic
         # expert merges (the fixture's merge scenes)

@@ -673,11 +673,34 @@ def _override_attention(model, kappa, gamma) -> None:
 def common(q: argparse.ArgumentParser) -> None:
     q.add_argument("--json", action="store_true", help="print one machine-readable JSON object on stdout")
     q.add_argument("--quiet", action="store_true", help="no progress display")
+    q.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                   help="diagnostics on stderr (engine choices, cache hits and misses, resolved files), beside the progress")
+
+
+LOGGERS = ("toolchain", "teacher", "student", "quant")
+
+
+def setup_logging(verbose: bool) -> None:
+    """Diagnostics through `logging` (each module's logger, under the four packages), on stderr:
+    warnings always, debug records with --verbose (or SDDT_VERBOSE=1, which torchrun workers inherit)."""
+    import logging
+
+    verbose = verbose or os.environ.get("SDDT_VERBOSE", "") not in ("", "0")
+    if verbose:
+        os.environ["SDDT_VERBOSE"] = "1"          # the processes a command starts (torchrun workers) log too
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("sddt %(levelname)s %(name)s: %(message)s"))
+    for name in LOGGERS:
+        log = logging.getLogger(name)
+        log.handlers[:] = [handler]
+        log.propagate = False
+        log.setLevel(logging.DEBUG if verbose else logging.WARNING)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sddt", description="Distil, quantize, validate and gate the SDD diffusion trajectory planner.")
     p.add_argument("--version", action="version", version=f"sddt {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="diagnostics on stderr (also after the command)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     data = sub.add_parser("data", help="drive logs and datasets", description="Drive logs (MCAP) and training datasets.")
@@ -1081,6 +1104,7 @@ def _error_file(line: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    setup_logging(bool(getattr(args, "verbose", False)))
     try:
         return int(args.func(args))
     except InputError as e:

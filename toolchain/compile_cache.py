@@ -115,4 +115,9 @@ def resolve_engine(requested: str | None, device: str, deployable: bool) -> str:
         raise InputError(None, "--engine aoti runs a deployable's compiled runtime; a checkpoint plans eager or with --engine compile")
     if e == "aoti" and device != "cpu":
         raise InputError(None, "--engine aoti is the CPU runtime; on CUDA use --engine compile")
+    import logging
+
+    logging.getLogger(__name__).debug("engine: asked %s (SDDT_ENGINE %s), %s on %s -> %s", requested or "auto",
+                                      os.environ.get("SDDT_ENGINE") or "unset", "a deployable" if deployable else "a checkpoint",
+                                      device, e)
     return e

@@ -1,6 +1,6 @@
 """`sddt evaluate`: score planners on a split's scenarios, closed or open loop, and print the
 paper's Table I (NC, DAC, TTC, Comf., EP, SM-PDMS, overall and per style) and the Val14 part of
-Table II (Score, Collisions, TTC, Drivable, Comfort, Progress)."""
+Table II (PDMS in the Score column's place, Collisions, TTC, Drivable, Comfort, Progress)."""
 
 from __future__ import annotations
 
@@ -15,14 +15,14 @@ from toolchain.dataset.loader import read_manifest
 from toolchain.errors import InputError
 from toolchain.evaluation.baselines import IDMPlanner
 from toolchain.evaluation.closed_loop import open_loop_plans, run_closed_loop
-from toolchain.evaluation.metrics import MetricConfig, agents_window, displacement_errors, route_progress, score_trajectory, style_statistics
+from toolchain.evaluation.metrics import MetricConfig, displacement_errors, route_progress, score_trajectory, style_statistics
 from toolchain.evaluation.record import safe_name, write_rollout
 from toolchain.evaluation.scenario import make_scenarios
 from toolchain.logformat.reader import read_log
 from toolchain.logformat.topics import STYLES
 
 TABLE1 = (("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc_style"), ("Comf.", "comfort_style"), ("EP", "ep_style"), ("SM-PDMS", "sm_pdms"))
-TABLE2 = (("Score", "pdms"), ("Collisions", "nc"), ("TTC", "ttc"), ("Drivable", "dac"), ("Comfort", "comfort"), ("Progress", "ep"))
+TABLE2 = (("PDMS", "pdms"), ("Collisions", "nc"), ("TTC", "ttc"), ("Drivable", "dac"), ("Comfort", "comfort"), ("Progress", "ep"))
 
 
 def split_logs(data_dir: str | Path, split: str, logs_dir: str | Path | None = None):
@@ -150,7 +150,7 @@ def evaluate(planners: dict, data_dir, split: str = "test", mode: str = "closed"
             rows = []
             for sc, f, traj in plans:
                 frames = np.arange(f, f + F + 1)
-                agents = agents_window(sc, frames)
+                agents = sc.agents(frames)
                 route = sc.route()
                 expert = sc.log.ego[frames, :3]
                 ref = max(route_progress(expert, route), route_progress(idm_plans[(sc.name, f)], route))
@@ -195,7 +195,7 @@ def markdown(results: dict, sampler_note: str = "") -> str:
     for name, res in results["planners"].items():
         for tag, summ in [(name, res["overall"])] + [(f"{name} ({s[0].upper()})", v) for s, v in res["by_style"].items()]:
             lines.append(f"| {tag} | " + " | ".join(_fmt(summ[k]) for _, k in TABLE1) + " |")
-    lines += ["", "Table II (Val14 columns; scores x 100)", ""]
+    lines += ["", "Table II (Val14 columns; scores x 100; the score is PDMS, not nuPlan's closed-loop score: docs/evaluation.md)", ""]
     lines.append("| Planner | " + " | ".join(h for h, _ in TABLE2) + " | ADE (m) | FDE (m) |")
     lines.append("|---" * (len(TABLE2) + 3) + "|")
     for name, res in results["planners"].items():

@@ -303,13 +303,6 @@ def style_statistics(traj: np.ndarray, agents: SceneAgents, ego_size) -> dict:
             "headway": float(np.median(heads)) if heads else float("nan")}
 
 
-def agents_window(scenario, frames) -> SceneAgents:
-    """The scenario's agents on an arbitrary frame window (open-loop horizons)."""
-    from toolchain.evaluation.scenario import agents_on
-
-    return agents_on(scenario.tracks, frames)
-
-
 def nearby_agents(traj: np.ndarray, ego_size, agents: SceneAgents, horizon: float) -> np.ndarray:
     """Indices of the agents that could touch the ego's box, or its constant-velocity projection up to
     `horizon` s, at any time of the trajectory: the others are farther from every trajectory point

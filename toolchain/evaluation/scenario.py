@@ -100,8 +100,9 @@ class Scenario:
     def expert(self) -> np.ndarray:
         return self.log.ego[self.frames, :3].copy()
 
-    def agents(self) -> SceneAgents:
-        return agents_on(self.tracks, self.frames)
+    def agents(self, frames: np.ndarray | None = None) -> SceneAgents:
+        """The scenario's agents on its own frames, or on another window (open-loop horizons)."""
+        return agents_on(self.tracks, self.frames if frames is None else frames)
 
     def route(self) -> np.ndarray:
         return route_polyline(self.log, int(self.log.t_ns[self.start]))

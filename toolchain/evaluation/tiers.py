@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -580,6 +581,8 @@ def load_cached(key: str) -> dict | None:
     if chunks:
         out = out or {"rows": [], "seconds": None}
         out["chunks"] = chunks
+    logging.getLogger(__name__).debug("tier cache %s: %s", d, "absent" if out is None else
+                                      f"{len(out['rows'])} rows cached, {len(out.get('chunks', {}))} more from completed chunks")
     return out
 
 

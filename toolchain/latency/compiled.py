@@ -45,6 +45,7 @@ import torch.utils._pytree as pytree
 
 from toolchain.latency.model import Trace, tracing
 from toolchain.latency.replay import _median_call, eager_op_time, measure_ops
+from toolchain.latency.workloads import glue_workload_net
 
 CONSTANTS = ("call_us", "leaf_us", "kernel_us", "gemm_us", "fusion")
 ROWS = 3                # the leading (dynamic) dimension of every workload's example
@@ -172,7 +173,6 @@ def _workloads(names: tuple[str, ...] | None = None) -> dict:
         grad = ((x[:, :, None] - obst) * (e / d.clamp(min=1e-3))[..., None]).sum(2)
         return x - 0.1 * grad, e.sum((1, 2))
 
-    from toolchain.latency.host import glue_workload_net
     net, x0 = glue_workload_net(batch=R * 8)
 
     def block(x):
@@ -189,11 +189,11 @@ def _workloads(names: tuple[str, ...] | None = None) -> dict:
 
 
 def _workloads_digest() -> str:
-    """The workloads' source (this file and the host module's transformer): their package's key."""
+    """The workloads' source (this file and the shared held-out transformer): their package's key."""
     import hashlib
 
-    from toolchain.latency import host
-    return hashlib.sha256(Path(__file__).read_bytes() + Path(host.__file__).read_bytes()).hexdigest()[:12]
+    from toolchain.latency import workloads
+    return hashlib.sha256(Path(__file__).read_bytes() + Path(workloads.__file__).read_bytes()).hexdigest()[:12]
 
 
 def _workload_package(progress=None, names: tuple[str, ...] | None = None) -> Path:

@@ -9,8 +9,9 @@ machine by `sddt profile calibrate` (device = "cpu"): its matmul throughput per 
 bandwidth and per-op dispatch cost come from timings, not from a data sheet.
 
 Where they live: the target profiles are the repository's top-level `profiles/*.toml`, shipped in
-a wheel as package data `toolchain/profiles/*.toml` (setup.py copies them) and read with
-importlib.resources; an editable install or a source checkout reads `profiles/` itself. Nothing is
+a wheel as package data `toolchain/profiles/*.toml` (`toolchain/profiles` is a link to the
+top-level directory, declared as package data in pyproject.toml) and read with importlib.resources;
+an editable install or a source checkout reads `profiles/` through the same link. Nothing is
 ever written there. The host calibration is the user's, not the package's: the name `host` means
 `$XDG_CACHE_HOME/sddt/host.toml` (default ~/.cache/sddt/host.toml), where `sddt profile calibrate`
 writes by default; `sddt validate` and the pipeline keep their own (see `validate_host_profile`).

@@ -39,6 +39,7 @@ from __future__ import annotations
 import abc
 import hashlib
 import json
+import logging
 import os
 import platform
 import shutil
@@ -533,12 +534,17 @@ class Pipeline:
     def complete(self, name: str, key: str) -> dict | None:
         """The stage's record if it is complete under `key` and its outputs still hash as recorded."""
         rec = self.record(name)
+        log = logging.getLogger(__name__)
         if not rec or rec.get("key") != key or rec.get("status") != "done":
+            log.debug("stage %s: not complete under key %s (%s)", name, key[:12],
+                      "no record" if not rec else f"recorded key {str(rec.get('key'))[:12]}, status {rec.get('status')}")
             return None
         try:
             if digest_tree(self.stages[name].artifact_paths(), self.stages[name].out) != rec.get("digest"):
+                log.debug("stage %s: its outputs no longer hash to the recorded digest: rerun", name)
                 return None
-        except FileNotFoundError:
+        except FileNotFoundError as e:
+            log.debug("stage %s: an output is missing (%s): rerun", name, e.filename)
             return None
         return rec
 
