@@ -30,11 +30,10 @@ def main() -> None:
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
 
-    import numpy as np
     import torch
 
     from teacher.train import load_model
-    from toolchain.dataset.loader import DriveDataset
+    from toolchain.dataset.loader import DriveDataset, evenly_spaced
     from toolchain.diffusion.samplers import SamplerSpec
     from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.planning.planner import Planner, PlannerConfig
@@ -43,7 +42,7 @@ def main() -> None:
     teacher, meta = load_model(a.teacher, kinds=("sdd-teacher",))
     schedule = NoiseSchedule(ScheduleConfig(**meta["schedule"]))
     ds = DriveDataset(a.data, "val")
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(a.scenes, len(ds))).astype(np.int64))
+    idx = evenly_spaced(len(ds), a.scenes)
     pcfg = PlannerConfig(sampler=SamplerSpec("ddim", 15))
     ref = Planner(teacher, schedule, pcfg)
     others = [("teacher, other noise", ref, 7_777_777)]

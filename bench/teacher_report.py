@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from teacher.train import load_model
-from toolchain.dataset.loader import DriveDataset
+from toolchain.dataset.loader import DriveDataset, evenly_spaced
 from toolchain.diffusion.samplers import SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.logformat.topics import STYLES
@@ -58,7 +58,7 @@ def main() -> None:
     torch.set_grad_enabled(False)
     model, meta = load_model(a.model)
     ds = DriveDataset(a.data, a.split)
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(a.scenes, len(ds))).astype(int))
+    idx = evenly_spaced(len(ds), a.scenes)
     sched = NoiseSchedule()
     spec = SamplerSpec(a.sampler, a.steps if a.sampler == "ddim" else 1000)
     planners = {m: Planner(model, sched, PlannerConfig(sampler=spec, guidance=GuidanceConfig(mode=m))) for m in ("dynamic", "off")}

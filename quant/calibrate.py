@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from toolchain.dataset.loader import evenly_spaced
 from quant.config import QuantConfig
 from quant.deploy import DeployModel, pack
 from quant.fakequant import scale_for
@@ -33,6 +34,7 @@ from quant.policy import PrecisionPolicy, default_policy, layer_kind
 from toolchain.diffusion.samplers import SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.evaluation.metrics import ade_fde
+from toolchain.evaluation.stats import describe
 from toolchain.planning.guidance import GuidanceConfig
 from toolchain.planning.planner import Planner, PlannerConfig
 from toolchain.progress import Progress
@@ -99,11 +101,6 @@ def safety_effect(sel: Selected, ref: Selected) -> dict:
     flips = (sel.fallback != ref.fallback) | (sel.hit != ref.hit)
     added = (sel.collision - ref.collision).clamp(min=0.0)
     return {"safety_flips": int(flips.sum()), "collision_cost_added": round(float(added.mean()), 5)}
-
-
-def summary(a: np.ndarray) -> dict:
-    return {"median": round(float(np.median(a)), 4), "mean": round(float(np.mean(a)), 4),
-            "p90": round(float(np.percentile(a, 90)), 4), "max": round(float(np.max(a)), 4)}
 
 
 @torch.no_grad()
@@ -297,7 +294,7 @@ def fidelity(student, deploy: DeployModel, schedule: NoiseSchedule, ds, cfg: Qua
              seed: int = 20_000) -> dict:
     """The deployable (emulated path, then the integer path) against the FP32 student on `scenes`
     val scenes, same noise: ADE / FDE of the selected plan and the integer-vs-emulated difference."""
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(scenes, len(ds))).astype(np.int64))
+    idx = evenly_spaced(len(ds), scenes)
     pcfg = planner_config(cfg, deploy.timesteps)
     prog = Progress(3 * len(idx), "fidelity", unit="plans", quiet=quiet)
     ref = plan_scenes(student, schedule, pcfg, ds, idx, cfg.calib_batch, seed, prog)
@@ -312,6 +309,6 @@ def fidelity(student, deploy: DeployModel, schedule: NoiseSchedule, ds, cfg: Qua
     ade_r, fde_r = ade_fde(real, ref)
     diff = (real - emu).norm(dim=-1).amax(-1).numpy()
     return {"scenes": int(len(idx)), "split": "val", "seed": seed,
-            "emulated_vs_fp32_student": {"ade": summary(ade), "fde": summary(fde)},
-            "int8_kernels_vs_fp32_student": {"ade": summary(ade_r), "fde": summary(fde_r)},
-            "int8_kernels_vs_emulated_max_waypoint_m": summary(diff)}
+            "emulated_vs_fp32_student": {"ade": describe(ade), "fde": describe(fde)},
+            "int8_kernels_vs_fp32_student": {"ade": describe(ade_r), "fde": describe(fde_r)},
+            "int8_kernels_vs_emulated_max_waypoint_m": describe(diff)}

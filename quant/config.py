@@ -7,6 +7,7 @@ import tomllib
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
+from toolchain.planning.planner import CANDIDATES
 from quant.observers import COMBINE_RULES, OBSERVERS
 from toolchain.errors import InputError
 
@@ -17,7 +18,7 @@ LAYER_KINDS = ("attn_in", "context", "attn_out", "ff_in", "ff_hidden", "ada", "o
 class QuantConfig:
     calib_scenes: int = 128          # train-split scenes the calibration plans (at least 128 for stable ranges)
     calib_batch: int = 16            # scenes per planning call during calibration
-    candidates: int = 16             # K, as deployed
+    candidates: int = CANDIDATES     # K, as deployed
     steps: int | None = None         # DDIM steps; None: the student's deployment timesteps (its checkpoint's
     spacing: str | None = None       # `deploy` record; DDIM-15 trailing for a teacher). Set, they must agree with it.
     guidance: str = "dynamic"        # calibration runs the deployment loop, guidance included

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+from toolchain.diffusion.samplers import DDIM_STEPS
 from teacher.config import ModelConfig, check_field_types
 from teacher.train import TrainConfig, _from, read_preset
 from toolchain.errors import InputError
@@ -27,7 +28,7 @@ class DistillConfig:
     w_traj: float = 0.5           # student DDIM-N plan vs the teacher's deterministic plan (traj_teacher_steps; reference set)
     # timesteps: a share drawn from the deployable's DDIM timesteps, the rest uniform on [0, T)
     ddim_share: float = 0.5
-    ddim_steps: int = 15
+    ddim_steps: int = DDIM_STEPS
     ddim_spacing: str = "trailing"
     # the cached teacher-target pool: every train sample in `pool_views` perturbed views (the
     # teacher's recovery augmentation), each with TrainConfig.noise_per_sample (t, eps) draws

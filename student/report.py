@@ -17,8 +17,9 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from toolchain.dataset.loader import DriveDataset
-from toolchain.diffusion.samplers import SamplerSpec, ddim_timesteps
+from toolchain.planning.planner import CANDIDATES
+from toolchain.dataset.loader import DriveDataset, evenly_spaced
+from toolchain.diffusion.samplers import DDIM_STEPS, SamplerSpec, ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.evaluation.metrics import ade_fde
 from toolchain.planning.planner import Planner, PlannerConfig
@@ -32,7 +33,7 @@ def _count(fn) -> int:
 
 
 @torch.no_grad()
-def flops_per_call(model, batch: dict, candidates: int = 16, steps: int = 15) -> dict:
+def flops_per_call(model, batch: dict, candidates: int = CANDIDATES, steps: int = DDIM_STEPS) -> dict:
     """FLOPs of one planning call for one scene (batch of 1)."""
     b = {k: v[:1] for k, v in batch.items()}
     cond = model.encode(b)
@@ -49,11 +50,11 @@ def flops_per_call(model, batch: dict, candidates: int = 16, steps: int = 15) ->
 
 
 @torch.no_grad()
-def fidelity(teacher, student, schedule: NoiseSchedule, ds: DriveDataset, scenes: int = 64, candidates: int = 16,
+def fidelity(teacher, student, schedule: NoiseSchedule, ds: DriveDataset, scenes: int = 64, candidates: int = CANDIDATES,
              batch: int = 16, seed: int = 0, teacher_ddpm: bool = True, quiet: bool = False,
              timesteps: list[int] | None = None) -> dict:
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(scenes, len(ds))).astype(np.int64))
-    timesteps = list(timesteps) if timesteps else ddim_timesteps(schedule.T, 15)
+    idx = evenly_spaced(len(ds), scenes)
+    timesteps = list(timesteps) if timesteps else ddim_timesteps(schedule.T, DDIM_STEPS)
     n = len(timesteps)
     mk = lambda m, spec: Planner(m, schedule, PlannerConfig(num_candidates=candidates, sampler=spec))  # noqa: E731
     ddim = SamplerSpec("ddim", n)
@@ -90,13 +91,13 @@ def fidelity(teacher, student, schedule: NoiseSchedule, ds: DriveDataset, scenes
 
 def distill_report(teacher, student, schedule: NoiseSchedule, data_dir, split: str = "val", scenes: int = 64,
                    teacher_ddpm: bool = True, quiet: bool = False, timesteps: list[int] | None = None,
-                   candidates: int = 16) -> dict:
+                   candidates: int = CANDIDATES) -> dict:
     """timesteps: the student's deployment DDIM timesteps (its checkpoint's deploy.timesteps);
     None: DDIM-15 trailing. The `*_ddim15` ratio keys are kept for the default and name the
     actual step count otherwise."""
     ds = DriveDataset(data_dir, split)
     b = ds.gather(np.arange(1))
-    timesteps = list(timesteps) if timesteps else ddim_timesteps(schedule.T, 15)
+    timesteps = list(timesteps) if timesteps else ddim_timesteps(schedule.T, DDIM_STEPS)
     n = len(timesteps)
     ft, fs = flops_per_call(teacher, b, candidates, n), flops_per_call(student, b, candidates, n)
     rep = {"teacher": ft, "student": fs, "ddim_timesteps": timesteps,

@@ -127,3 +127,17 @@ def test_a_cluster_bootstrap_is_as_wide_as_its_independent_units():
     assert clus["half_width"] / rows["half_width"] > 2.0
     one = summary(v[:6], clusters=clusters[:6])                   # one cluster: no interval
     assert one["ci_low"] is None and one["clusters"] == 1
+
+
+def test_describe_is_the_spread_every_distance_report_uses():
+    from toolchain.evaluation.stats import describe
+
+    d = describe([0.0, 1.0, 2.0, 3.0, 4.0])
+    assert d == {"median": 2.0, "mean": 2.0, "p90": 3.6, "max": 4.0, "n": 5}
+
+
+def test_evenly_spaced_scenes_cover_the_split_and_never_repeat():
+    from toolchain.dataset.loader import evenly_spaced
+
+    assert evenly_spaced(10, 3).tolist() == [0, 4, 9]
+    assert evenly_spaced(3, 8).tolist() == [0, 1, 2] and evenly_spaced(5, 5).dtype == np.int64

@@ -16,6 +16,8 @@ import tempfile
 import traceback
 from pathlib import Path
 
+from toolchain.diffusion.samplers import DDIM_STEPS
+from toolchain.planning.planner import CANDIDATES
 from toolchain import __version__
 from toolchain.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OK, InputError
 
@@ -371,7 +373,7 @@ def cmd_pipeline(args) -> int:
 
 
 # ---- plan --------------------------------------------------------------------------------------------
-PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": 16, "guidance": "dynamic", "selection": "cost", "safety": "on"}   # for --model
+PLANNER_DEFAULTS = {"sampler": "ddim", "candidates": CANDIDATES, "guidance": "dynamic", "selection": "cost", "safety": "on"}   # for --model
 
 
 def _engine(args, model, meta) -> str:
@@ -406,7 +408,7 @@ def _planner_from_args(args, model, meta):
         stored = defaults.get("timesteps") or (dep.get("timesteps") if isinstance(dep.get("timesteps"), list) else None)
         use_stored = opt["sampler"] == "ddim" and args.steps is None and stored
         steps = (len(stored) if use_stored else args.steps if args.steps is not None
-                 else 1000 if opt["sampler"] == "ddpm" else 15)
+                 else 1000 if opt["sampler"] == "ddpm" else DDIM_STEPS)
         cfg = PlannerConfig(num_candidates=opt["candidates"],
                             sampler=SamplerSpec(opt["sampler"], steps, timesteps=tuple(stored) if use_stored else None),
                             guidance=GuidanceConfig(mode=opt["guidance"]),

@@ -30,17 +30,13 @@ from toolchain.atomic import atomic_file, finite, out_dir_or_absent, write_json
 from toolchain.errors import InputError
 import torch
 
+from toolchain.evaluation.stats import describe
 from toolchain.latency.host import host_threads, load_host_profile, measure_stages, validate_host_profile
 from toolchain.latency.model import price, tracing
 from toolchain.latency.replay import price_replay
 from toolchain.latency.profiles import list_profiles, load_profile
 
 TABLE_VI = {"input": 4.5, "encoder": 14.0, "denoise": 66.5, "selection": 8.0, "total": 93.0}
-
-
-def _summ(a) -> dict:
-    a = np.asarray(a)
-    return {"median": round(float(np.median(a)), 4), "mean": round(float(np.mean(a)), 4), "p90": round(float(np.percentile(a, 90)), 4)}
 
 
 def _errors(pred: dict, stages: dict, total: dict) -> dict:
@@ -199,7 +195,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     from quant.deployable import Deployable
     from quant.calibrate import ade_fde, plan_scenes
     from teacher.train import load_model
-    from toolchain.dataset.loader import DriveDataset
+    from toolchain.dataset.loader import DriveDataset, evenly_spaced
     from toolchain.planning.planner import Planner
 
     t0 = time.perf_counter()
@@ -238,7 +234,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     schedule, pcfg = dep.schedule, dep.config
     K = pcfg.num_candidates
     val = DriveDataset(data_dir, "val")
-    idx = np.unique(np.linspace(0, len(val) - 1, min(scenes, len(val))).astype(np.int64))
+    idx = evenly_spaced(len(val), scenes)
     engine = dep.engine(engine)
     dplanner = dep.planner(engine)
     fidelity: dict = {"engine": engine}
@@ -260,7 +256,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     styles = style_sweep(dplanner, schedule, pcfg, val, idx, seed)
     fidelity.update({"open_loop": dict(fidelity.get("open_loop", {}), scenes=int(len(idx)), split="val",
                                        teacher_sampler=f"DDIM-{len(deploy.timesteps)}", candidates=K, guidance=pcfg.guidance.mode,
-                                       selection=pcfg.selection.mode, ade_m=_summ(ade), fde_m=_summ(fde)),
+                                       selection=pcfg.selection.mode, ade_m=describe(ade), fde_m=describe(fde)),
                      "style_sweep": styles,
                      # the deployable's planned speed follows the style command on the same scenes (same noise):
                      # aggressive > normal > conservative, both paired differences' intervals above 0

@@ -21,6 +21,12 @@ from toolchain.errors import InputError
 from toolchain import safetensors_io, strict_json
 
 
+def evenly_spaced(n: int, k: int) -> np.ndarray:
+    """The indices of k samples spread evenly over a split of n (all n when k >= n), sorted, int64:
+    the scenes every report's fixed-size check plans (validate, quantize, distill, the benches)."""
+    return np.unique(np.linspace(0, n - 1, min(k, n)).astype(np.int64))
+
+
 def read_manifest(root: str | Path) -> dict:
     root = Path(root)
     path = root / "manifest.json"

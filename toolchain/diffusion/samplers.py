@@ -22,6 +22,9 @@ from toolchain.diffusion.schedule import NoiseSchedule
 SPACINGS = ("trailing", "leading", "linspace")
 
 
+DDIM_STEPS = 15      # the deployable's DDIM step count: the default of every DDIM sampler and planner
+
+
 def ddim_timesteps(T: int, n: int, spacing: str = "trailing") -> list[int]:
     """The n timesteps a DDIM sampler visits, in decreasing order.
 
@@ -142,7 +145,7 @@ class DDIMSampler(_Sampler):
         self.eta = eta
         self.spacing = spacing
 
-    def set_timesteps(self, num_steps: int = 15, timesteps: list[int] | None = None) -> None:
+    def set_timesteps(self, num_steps: int = DDIM_STEPS, timesteps: list[int] | None = None) -> None:
         """Either a step count (with this sampler's spacing) or an explicit timestep list (the
         deployable stores its list and passes it here)."""
         self._set(list(timesteps) if timesteps is not None else ddim_timesteps(self.schedule.T, num_steps, self.spacing))
@@ -179,7 +182,7 @@ class DDIMSampler(_Sampler):
 class SamplerSpec:
     """What `--sampler ddpm|ddim --steps N` asks for, as data stored with plans and artifacts."""
     kind: str = "ddim"
-    steps: int = 15
+    steps: int = DDIM_STEPS
     eta: float = 0.0
     spacing: str = "trailing"
     timesteps: tuple[int, ...] | None = None    # DDIM: an explicit list (a deployable's or a student's stored one)

@@ -57,6 +57,14 @@ def _groups(n: int, strata) -> list[np.ndarray]:
     return groups
 
 
+def describe(values) -> dict:
+    """A sample's spread without an interval (per-scene ADE, waypoint errors): median, mean, p90, max
+    and n, rounded to 4 decimals; the one summary every report of plan distances uses."""
+    a = np.asarray(values, dtype=np.float64)
+    return {"median": round(float(np.median(a)), 4), "mean": round(float(a.mean()), 4),
+            "p90": round(float(np.percentile(a, 90)), 4), "max": round(float(a.max()), 4), "n": int(a.size)}
+
+
 def bootstrap_means(values, strata=None, n_boot: int = N_BOOT, seed: int = SEED, clusters=None) -> np.ndarray:
     """(n_boot,) means of stratified bootstrap replicates of `values` (each stratum resampled
     with replacement to its own size). `clusters` (a label per value, instead of strata): whole

@@ -37,7 +37,7 @@ from toolchain.errors import InputError
 from toolchain.evaluation.closed_loop import _track, initial_steer, run_closed_loop
 from toolchain.evaluation.metrics import MetricConfig, displacement_errors, route_progress, score_trajectory, style_statistics
 from toolchain.evaluation.scenario import Scenario, agents_on, route_polyline, tracks
-from toolchain.evaluation.stats import paired_delta, summary
+from toolchain.evaluation.stats import describe, paired_delta, summary
 from toolchain.logformat.topics import STYLES
 from toolchain.progress import Progress
 
@@ -528,9 +528,7 @@ def plan_ade(result: dict, a: str, b: str) -> dict:
     pa, pb = result[a]["plans"].astype(np.float64), result[b]["plans"].astype(np.float64)
     d = np.linalg.norm(pa - pb, axis=-1)
     ade, fde = d.mean(1), d[:, -1]
-    q = lambda v: {"median": round(float(np.median(v)), 4), "mean": round(float(v.mean()), 4),   # noqa: E731
-                   "p90": round(float(np.percentile(v, 90)), 4), "n": int(len(v))}
-    return {"ade_m": q(ade), "fde_m": q(fde)}
+    return {"ade_m": describe(ade), "fde_m": describe(fde)}
 
 
 # ---- the reference's cache --------------------------------------------------------------------------

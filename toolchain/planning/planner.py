@@ -17,17 +17,20 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from toolchain.diffusion.samplers import SamplerSpec
+from toolchain.diffusion.samplers import DDIM_STEPS, SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.planning.guidance import GuidanceConfig, guide, lam, step_weight
 from toolchain.planning.scene import SceneContext, scene_context
 from toolchain.planning.selection import SelectionConfig, make_feasible, select
 
 
+CANDIDATES = 16      # K, the sampled candidates per planning call: the default of every planner and of quantization
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
-    num_candidates: int = 16                              # K
-    sampler: SamplerSpec = SamplerSpec("ddim", 15)
+    num_candidates: int = CANDIDATES                      # K
+    sampler: SamplerSpec = SamplerSpec("ddim", DDIM_STEPS)
     guidance: GuidanceConfig = GuidanceConfig()
     selection: SelectionConfig = SelectionConfig()
     clip_x0: float | None = 8.0                            # clamp of the denoised estimate (model units)
