@@ -19,6 +19,7 @@ from pathlib import Path
 from toolchain.diffusion.samplers import DDIM_STEPS
 from toolchain.planning.planner import CANDIDATES
 from toolchain import __version__
+from toolchain.provenance import run_provenance
 from toolchain.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OK, InputError
 
 DEFAULT_DATA = Path("data/default")
@@ -636,8 +637,10 @@ def _evaluate_bank(args, planners: dict, note: str) -> int:
         return EXIT_OK
     rep["note"] = note
     rep["world_size"] = shard.world
+    rep["provenance"] = run_provenance()
     rep = finite(rep)
     return _write_evaluation(args, rep, markdown(rep), "report")
+
 
 
 def _recorded_dataset(data, artifacts, models) -> Path:

@@ -95,3 +95,20 @@ def relative_to_dir(target: str | Path, base: str | Path) -> str:
     """target as a path relative to the directory base (both resolved), for records that survive
     moving a run directory as a whole."""
     return os.path.relpath(Path(target).resolve(), Path(base).resolve())
+
+
+def run_provenance() -> dict:
+    """What produced a report: the source commit, the versions, the machine, the command line and
+    when (UTC). Reports carry it so a results page can name the commit and command of each number."""
+    import datetime
+    import platform
+    import sys
+
+    import torch
+
+    from toolchain import __version__
+    from toolchain.gitrev import git_commit
+
+    return {"git_commit": git_commit(), "toolchain": __version__, "torch": torch.__version__, "platform": platform.platform(),
+            "command": "sddt " + " ".join(sys.argv[1:]),
+            "created": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}

@@ -31,6 +31,7 @@ from toolchain.errors import InputError
 import torch
 
 from toolchain.evaluation.stats import describe
+from toolchain.provenance import run_provenance
 from toolchain.latency.host import host_threads, load_host_profile, measure_stages, validate_host_profile
 from toolchain.latency.model import price, tracing
 from toolchain.latency.replay import price_replay
@@ -293,7 +294,7 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
                                                          "planner": {"candidates": K, "guidance": pcfg.guidance.mode,
                                                                      "selection": pcfg.selection.mode}},
               "teacher": str(teacher_path), "data": str(data_dir), "profile": profile, "fidelity": fidelity, "latency": latency,
-              "figures": figures, "wall_s": round(time.perf_counter() - t0, 1)}
+              "figures": figures, "wall_s": round(time.perf_counter() - t0, 1), "provenance": run_provenance()}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "report.json", finite(report))
     with atomic_file(out / "report.md", "w") as f:
