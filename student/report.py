@@ -111,3 +111,21 @@ def distill_report(teacher, student, schedule: NoiseSchedule, data_dir, split: s
         rep["fidelity"] = fidelity(teacher, student, schedule, ds, scenes=scenes, candidates=candidates,
                                    teacher_ddpm=teacher_ddpm, quiet=quiet, timesteps=timesteps)
     return rep
+
+
+def write_report(teacher_dir, student_dir, data_dir, out_path, scenes: int = 64, teacher_ddpm: bool = True,
+                 quiet: bool = False, extra: dict | None = None) -> dict:
+    """The distillation report of a distilled student (`sddt distill` and the pipeline's distill
+    stage both write it here): both checkpoints loaded, the student's own deployment timesteps,
+    written atomically to `out_path`; `extra` entries are added to it. Returns the report."""
+    from teacher.train import load_model
+    from toolchain.atomic import write_json
+    from toolchain.diffusion.schedule import ScheduleConfig
+
+    teacher, tmeta = load_model(teacher_dir)
+    student, smeta = load_model(student_dir)
+    rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), data_dir, scenes=scenes,
+                         teacher_ddpm=teacher_ddpm, quiet=quiet, timesteps=(smeta.get("deploy") or {}).get("timesteps"))
+    rep.update(extra or {})
+    write_json(out_path, rep)
+    return rep

@@ -184,10 +184,7 @@ def cmd_distill(args) -> int:
 
     from student.config import load_distill_preset
     from student.distill import distill
-    from student.report import distill_report
-    from teacher.train import load_model
-    from toolchain.atomic import write_json
-    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+    from student.report import write_report
 
     sizes, tcfg, dcfg = load_distill_preset(args.preset, args.config)
     if args.steps is not None:
@@ -199,13 +196,9 @@ def cmd_distill(args) -> int:
         return EXIT_OK
     report_path = args.out / "report.json"
     if args.report_scenes >= 0 and not (s["resumed_from"] >= s["steps"] and report_path.exists()):
-        teacher, tmeta = load_model(args.teacher)
-        student, smeta = load_model(args.out / "model")
-        rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), args.data,
-                             scenes=args.report_scenes, teacher_ddpm=not args.no_ddpm, quiet=args.quiet,
-                             timesteps=(smeta.get("deploy") or {}).get("timesteps"))
-        rep["distill"] = {k: v for k, v in s.items() if k != "init_fresh"}
-        write_json(report_path, rep)
+        rep = write_report(args.teacher, args.out / "model", args.data, report_path, scenes=args.report_scenes,
+                           teacher_ddpm=not args.no_ddpm, quiet=args.quiet,
+                           extra={"distill": {k: v for k, v in s.items() if k != "init_fresh"}})
         s["report"] = str(report_path)
         r = rep["ratios"]
         fid = rep.get("fidelity", {})

@@ -53,7 +53,7 @@ def style_sweep(planner, schedule, pcfg, ds, idx, seed: int) -> dict:
     """Each scene planned under each style command with the same noise: mean planned speed per
     command and the paired differences aggressive - normal and normal - conservative (m/s, with
     95 % intervals, `toolchain.evaluation.stats`); `ordered` when both intervals lie above 0."""
-    from quant.calibrate import plan_scenes
+    from toolchain.planning.batch import plan_scenes
     from toolchain.evaluation.stats import paired_delta, summary
     from toolchain.planning.scene import DT
     from toolchain.synth.config import STYLES
@@ -194,7 +194,8 @@ def validate(artifact: Path, teacher_path: Path, data_dir: Path, profile: str, o
     (entries in bank order; default all). Under torchrun the tiers are sharded across the ranks;
     rank 0 does the rest and writes the report (other ranks return None)."""
     from quant.deployable import Deployable
-    from quant.calibrate import ade_fde, plan_scenes
+    from toolchain.evaluation.metrics import ade_fde
+    from toolchain.planning.batch import plan_scenes
     from teacher.train import load_model
     from toolchain.dataset.loader import DriveDataset, evenly_spaced
     from toolchain.planning.planner import Planner

@@ -227,9 +227,7 @@ class DistillStage(Stage):
 
     def execute(self, quiet):
         from student.distill import distill
-        from student.report import distill_report
-        from teacher.train import load_model
-        from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
+        from student.report import write_report
 
         sizes, tcfg, dcfg = _distill_cfg(self.cfg)
         teacher_dir = self.path("teacher", "model")
@@ -237,13 +235,8 @@ class DistillStage(Stage):
                     quiet=quiet, cache_dir=self.dir / "cache")
         out = {"steps": s["steps"], "resumed_from": s["resumed_from"], "parameters": s.get("parameters"), "val_loss": s.get("val_loss")}
         if self.cfg.report_scenes > 0:
-            teacher, tmeta = load_model(teacher_dir)
-            student, smeta = load_model(self.out / "model")
-            timesteps = (smeta.get("deploy") or {}).get("timesteps")      # the student's deployment steps
-            rep = distill_report(teacher, student, NoiseSchedule(ScheduleConfig(**tmeta["schedule"])), self.path("data", "dataset"),
-                                 scenes=self.cfg.report_scenes, teacher_ddpm=self.cfg.report_ddpm, quiet=quiet,
-                                 timesteps=timesteps)
-            write_json(self.out / "report.json", rep)
+            rep = write_report(teacher_dir, self.out / "model", self.path("data", "dataset"), self.out / "report.json",
+                               scenes=self.cfg.report_scenes, teacher_ddpm=self.cfg.report_ddpm, quiet=quiet)
             n = len(rep["ddim_timesteps"])
             fid = rep.get("fidelity", {}).get(f"student_ddim{n}_vs_teacher_ddim{n}", {})
             out.update(ratio_parameters=rep["ratios"]["parameters"], **{f"ade_to_teacher_ddim{n}": fid.get("ade")})
