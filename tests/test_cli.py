@@ -1,6 +1,7 @@
 """Integration: the real `sddt` console script, end to end on a tiny data set."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -61,9 +62,10 @@ def test_synth_build_inspect_validate(tmp_path):
 
 def test_internal_errors_exit_3_with_a_log(tmp_path, monkeypatch, capsys):
     from toolchain import cli
+    from toolchain.cli import data
 
     monkeypatch.setenv("SDDT_LOG_DIR", str(tmp_path))
-    monkeypatch.setattr(cli, "cmd_data_validate", lambda args: 1 / 0)  # build_parser binds it at call time
+    monkeypatch.setattr(data, "cmd_data_validate", lambda args: 1 / 0)  # build_parser binds it at call time
     assert cli.main(["data", "validate", "x.mcap"]) == 3
     err = capsys.readouterr().err
     logs = list(tmp_path.glob("error-*.log"))
@@ -190,7 +192,7 @@ def test_quantize_export_then_plan_and_evaluate_the_deployable(smoke_run, datase
 def test_verbose_logs_diagnostics_and_quiet_default_logs_none(capsys, monkeypatch):
     from toolchain.compile_cache import resolve_engine
 
-    monkeypatch.delenv("SDDT_VERBOSE", raising=False)
+    monkeypatch.setenv("SDDT_VERBOSE", "")          # restored (unset) after the test, whatever setup_logging sets
     parser = cli.build_parser()
     assert parser.parse_args(["-v", "profile", "list"]).verbose is True
     assert parser.parse_args(["gate", "--report", "r.json", "--out", "o", "--verbose"]).verbose is True
@@ -201,5 +203,6 @@ def test_verbose_logs_diagnostics_and_quiet_default_logs_none(capsys, monkeypatc
     cli.setup_logging(True)
     resolve_engine("auto", "cpu", deployable=False)
     assert "sddt DEBUG toolchain.compile_cache: engine: asked auto" in capsys.readouterr().err
-    monkeypatch.delenv("SDDT_VERBOSE", raising=False)
+    assert os.environ["SDDT_VERBOSE"] == "1"         # the processes a verbose command starts log too
+    monkeypatch.setenv("SDDT_VERBOSE", "")
     cli.setup_logging(False)

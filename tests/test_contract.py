@@ -17,6 +17,7 @@ from quant.artifact import (ARTIFACT_FILES, RUN_RECORD, artifact_dataset, export
                             planner_config, quantize, read_manifest)
 from quant.config import QuantConfig
 from toolchain import cli
+from toolchain.cli import planning as cli_planning
 from toolchain.diffusion.samplers import ddim_timesteps
 from toolchain.planning.safety import SafetyConfig
 from toolchain.errors import InputError
@@ -53,14 +54,14 @@ def test_the_manifest_planner_section_is_the_one_source(art, smoke_run, one_log,
     assert planner_config(m, art).num_candidates == 4
     args = cli.build_parser().parse_args(["plan", "--artifact", str(art), "--log", str(one_log), "--style", "normal",
                                           "--out", str(tmp_path / "p.mcap")])
-    dep = cli._load_deployable(args, art)
-    planner = cli._deployable_planner(args, dep)
+    dep = cli_planning._load_deployable(args, art)
+    planner = cli_planning._deployable_planner(args, dep)
     assert planner.cfg.num_candidates == 4 and planner.cfg.guidance.mode == p["guidance"] and planner.cfg == dep.config
     with pytest.raises(RuntimeError):          # a deployable never plans from the options
-        cli._planner_from_args(args, dep.model, dep.manifest)
+        cli_planning._planner_from_args(args, dep.model, dep.manifest)
     # a model keeps the CLI defaults
     teacher, tmeta = __import__("teacher.train", fromlist=["load_model"]).load_model(smoke_run[0] / "model")
-    assert cli._planner_from_args(args, teacher, tmeta).cfg.num_candidates == 16
+    assert cli_planning._planner_from_args(args, teacher, tmeta).cfg.num_candidates == 16
     rc, _ = _main(capsys, "plan", "--artifact", art, "--log", one_log, "--style", "normal", "--out", tmp_path / "p.mcap",
                   "--every", "60", "--quiet")
     assert rc == 0
@@ -294,10 +295,10 @@ def test_the_stored_timesteps_are_sampled_not_a_recomputed_spacing(art, student1
     (s / "checkpoint.json").write_text(json.dumps(meta))
     model, smeta = load_model(s)
     args = Namespace(sampler=None, steps=None, candidates=None, guidance=None, selection=None)
-    assert cli._planner_from_args(args, model, smeta).make_sampler().timesteps == ddim_timesteps(1000, 10, "leading")
+    assert cli_planning._planner_from_args(args, model, smeta).make_sampler().timesteps == ddim_timesteps(1000, 10, "leading")
     # beside an artifact, a model plans the artifact's list
-    cli._artifact_defaults(args, [art])
-    assert cli._planner_from_args(args, model, smeta).make_sampler().timesteps == read_manifest(art)["timesteps"]
+    cli_planning._artifact_defaults(args, [art])
+    assert cli_planning._planner_from_args(args, model, smeta).make_sampler().timesteps == read_manifest(art)["timesteps"]
 
 
 def _schedule(manifest):

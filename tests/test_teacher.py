@@ -110,7 +110,7 @@ def test_invalid_agent_changes_nothing(model, batch):
 
 def test_kappa_to_rho_is_one_inverse_used_by_the_cli(model):
     from teacher.encoder import KAPPA_MIN, rho_for_kappa
-    from toolchain.cli import _override_attention
+    from toolchain.cli.planning import _override_attention
 
     layer = model.encoder.agent_attn[0]
     before = layer.rho.detach().clone()

@@ -13,9 +13,7 @@ import sys
 from toolchain import __version__
 from toolchain.errors import EXIT_BAD_INPUT, InputError
 from toolchain.cli import data, deploy, planning, release, train
-from toolchain.cli.common import _error_file, _internal_error, common, setup_logging  # noqa: F401  (the public helpers)
-from toolchain.cli.planning import (PLANNER_DEFAULTS, _deployable_planner, _load_deployable,  # noqa: F401
-                                    _planner_from_args)
+from toolchain.cli.common import _error_file, _internal_error, setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
