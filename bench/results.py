@@ -86,7 +86,8 @@ def bank_section(path: Path, title: str | None, metrics: list[str], commit: str 
         if not t:
             continue
         ref = t.get("reference") or r.get("reference")
-        lines += [f"{name}: {t.get('scenarios')} rows over {t.get('scenes', '?')} independent scenes; paired deltas against "
+        unit = "rows" if tier == "one_shot" else "windows"
+        lines += [f"{name}: {t.get('scenarios')} {unit} over {t.get('scenes', '?')} independent scenes; paired deltas against "
                   f"**{ref}** (same scenes, same noise), 95 % intervals from a bootstrap over scenes.", "",
                   "| planner | " + " | ".join(LABELS.get(m, m) for m in metrics) + " |",
                   "|---|" + "---:|" * len(metrics)]
