@@ -7,7 +7,7 @@ import tomllib
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-from toolchain.planning.planner import CANDIDATES
+from toolchain.defaults import CANDIDATES
 from quant.observers import COMBINE_RULES, OBSERVERS
 from toolchain.errors import InputError
 

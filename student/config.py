@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from toolchain.diffusion.samplers import DDIM_STEPS
+from toolchain.defaults import DDIM_STEPS
 from teacher.config import ModelConfig, check_field_types
 from teacher.train import TrainConfig, _from, read_preset
 from toolchain.errors import InputError

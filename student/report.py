@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from toolchain.planning.planner import CANDIDATES
+from toolchain.defaults import CANDIDATES, DDIM_STEPS
 from toolchain.dataset.loader import DriveDataset, evenly_spaced
-from toolchain.diffusion.samplers import DDIM_STEPS, SamplerSpec, ddim_timesteps
+from toolchain.diffusion.samplers import SamplerSpec, ddim_timesteps
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.evaluation.metrics import ade_fde
 from toolchain.planning.planner import Planner, PlannerConfig

@@ -206,3 +206,11 @@ def test_verbose_logs_diagnostics_and_quiet_default_logs_none(capsys, monkeypatc
     assert os.environ["SDDT_VERBOSE"] == "1"         # the processes a verbose command starts log too
     monkeypatch.setenv("SDDT_VERBOSE", "")
     cli.setup_logging(False)
+
+
+def test_the_command_line_starts_without_importing_torch():
+    """`sddt --help` and the parser stay quick: torch and the models load only in the commands that use them."""
+    r = subprocess.run([sys.executable, "-c", "import sys, toolchain.cli as c; c.build_parser(); "
+                        "print(sorted(m for m in ('torch', 'cv2', 'rerun') if m in sys.modules))"],
+                       capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]"

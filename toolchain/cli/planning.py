@@ -5,9 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from toolchain.diffusion.samplers import DDIM_STEPS
 from toolchain.errors import EXIT_OK, InputError
-from toolchain.planning.planner import CANDIDATES
+from toolchain.defaults import CANDIDATES, DDIM_STEPS
 from toolchain.provenance import run_provenance
 from toolchain.cli.common import _emit, _json_default, _positive, common
 

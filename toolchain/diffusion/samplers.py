@@ -17,12 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from toolchain.defaults import DDIM_STEPS
 from toolchain.diffusion.schedule import NoiseSchedule
 
 SPACINGS = ("trailing", "leading", "linspace")
-
-
-DDIM_STEPS = 15      # the deployable's DDIM step count: the default of every DDIM sampler and planner
 
 
 def ddim_timesteps(T: int, n: int, spacing: str = "trailing") -> list[int]:

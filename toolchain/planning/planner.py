@@ -17,14 +17,12 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from toolchain.diffusion.samplers import DDIM_STEPS, SamplerSpec
+from toolchain.defaults import CANDIDATES, DDIM_STEPS
+from toolchain.diffusion.samplers import SamplerSpec
 from toolchain.diffusion.schedule import NoiseSchedule
 from toolchain.planning.guidance import GuidanceConfig, guide, lam, step_weight
 from toolchain.planning.scene import SceneContext, scene_context
 from toolchain.planning.selection import SelectionConfig, make_feasible, select
-
-
-CANDIDATES = 16      # K, the sampled candidates per planning call: the default of every planner and of quantization
 
 
 @dataclass(frozen=True)
