@@ -42,25 +42,22 @@ def main() -> None:
 
     import torch
 
-    from quant.artifact import cpu_runtime, default_planner, load_artifact, planner_config
+    from quant.deployable import Deployable
     from teacher.train import load_model
     from toolchain.dataset.features import FeatureConfig
-    from toolchain.diffusion.schedule import NoiseSchedule, ScheduleConfig
     from toolchain.evaluation.bank import load_bank
     from toolchain.evaluation.baselines import SDDPlannerAdapter
     from toolchain.evaluation.tiers import TierSettings, run_closed_loop_tier, run_one_shot, shard_from_env
     from toolchain.planning.planner import Planner
 
     shard_from_env()                                   # applies SDDT_THREADS
-    deploy, man = load_artifact(a.run / "deployable", int8_kernel="int", fp16="emulate")
+    dep = Deployable.open(a.run / "deployable", int8_kernel="int", fp16="emulate")
+    deploy, man, pcfg, sch = dep.model, dep.manifest, dep.config, dep.schedule
     deploy.state.count_calls = False
     teacher, _ = load_model(a.run / "stages" / "teacher" / "out" / "model", kinds=("sdd-teacher",))
-    pcfg = planner_config(man, "manifest")
-    sch = NoiseSchedule(ScheduleConfig(**man["schedule"]))
-    rt, _ = cpu_runtime(man, deploy, default_planner(deploy, man))
     planners = {"teacher (eager)": SDDPlannerAdapter(Planner(teacher, sch, pcfg)),
-                "deployable (aoti)": SDDPlannerAdapter(default_planner(deploy, man, engine="aoti", runtime=rt)),
-                "deployable (eager)": SDDPlannerAdapter(default_planner(deploy, man))}
+                "deployable (aoti)": SDDPlannerAdapter(dep.planner("aoti")),
+                "deployable (eager)": SDDPlannerAdapter(dep.planner("eager"))}
     if a.teacher_aoti:
         import tempfile
 

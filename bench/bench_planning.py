@@ -27,7 +27,8 @@ import torch
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_quant import interleaved  # noqa: E402
 
-from quant.artifact import artifact_dataset, cpu_runtime, default_planner, load_artifact, read_manifest  # noqa: E402
+from quant.artifact import cpu_runtime  # noqa: E402
+from quant.deployable import Deployable  # noqa: E402
 from teacher.train import load_model  # noqa: E402
 from toolchain.dataset.loader import DriveDataset  # noqa: E402
 from toolchain.diffusion.samplers import SamplerSpec  # noqa: E402
@@ -47,21 +48,21 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    manifest = read_manifest(a.artifact)
-    data = a.data or artifact_dataset(a.artifact, manifest)
-    model, manifest = load_artifact(a.artifact, int8_kernel="int", fp16="emulate")
+    dep = Deployable.open(a.artifact, int8_kernel="int", fp16="emulate")
+    data = a.data or dep.dataset()
+    model, manifest = dep.model, dep.manifest
     model.state.count_calls = False
-    eager = default_planner(model, manifest)
+    eager = dep.planner("eager")
     t0 = time.perf_counter()
-    rt, rec = cpu_runtime(manifest, model, eager)
+    _, rec = cpu_runtime(manifest, model, eager)            # built (cold) or loaded (cached): its record and load time
     load_s = time.perf_counter() - t0
-    planners = {"deployable eager": eager, "deployable aoti": default_planner(model, manifest, engine="aoti", runtime=rt)}
+    planners = {"deployable eager": eager, "deployable aoti": dep.planner("aoti")}
     compile_s = None
     val = DriveDataset(data, "val")
     one = val.gather(np.arange(1))
     many = val.gather(np.arange(min(16, len(val))))
     if a.compile:
-        planners["deployable compile"] = default_planner(model, manifest, engine="compile")
+        planners["deployable compile"] = dep.planner("compile")
         t0 = time.perf_counter()
         planners["deployable compile"].plan(one, seed=0)
         planners["deployable compile"].plan(many, seed=0)

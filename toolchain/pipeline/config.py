@@ -37,9 +37,9 @@ class DataStage:
     workers: int = 2                  # process count: not part of the cache key (it does not change the data)
 
     NAME = "data"
-    READS = ()            # the stages whose outputs it reads (their digests enter its key)
-    VERSION = 1                # bump when the stage's code changes what it writes: old cache entries rerun
-    NESTED = ()            # sub-tables merged key by key
+    READS = ()        # the stages whose outputs it reads (their digests enter its key)
+    VERSION = 1       # bump when the stage's code changes what it writes: old cache entries rerun
+    NESTED = ()       # sub-tables merged key by key
     RUNTIME = ("workers",)
 
 
