@@ -214,3 +214,15 @@ def test_the_command_line_starts_without_importing_torch():
                         "print(sorted(m for m in ('torch', 'cv2', 'rerun') if m in sys.modules))"],
                        capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]"
+
+
+def test_a_device_this_torch_does_not_have_is_a_usage_error(capsys):
+    import torch
+
+    parser = cli.build_parser()
+    bad = ["gpu"] + ([] if torch.cuda.is_available() else ["cuda"])
+    for d in bad:
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args(["plan", "--artifact", "a", "--log", "l.mcap", "--style", "normal", "--out", "o.mcap", "--device", d])
+        assert e.value.code == 2 and "--device" in capsys.readouterr().err
+    assert parser.parse_args(["train-teacher", "--data", "d", "--out", "o", "--device", "cpu"]).device == "cpu"

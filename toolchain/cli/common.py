@@ -6,6 +6,7 @@ import argparse
 import datetime as _dt
 import json
 import os
+import re
 import sys
 import tempfile
 import traceback
@@ -38,6 +39,18 @@ def _fraction(text: str) -> float:
     if not 0 <= v < 1:
         raise argparse.ArgumentTypeError(f"{text!r} must be in [0, 1)")
     return v
+
+
+def device(text: str) -> str:
+    """--device: cpu, cuda or cuda:N, and CUDA only where this torch has a GPU (else one line, exit 2)."""
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a device (cpu, cuda or cuda:N)")
+    if text.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise argparse.ArgumentTypeError(f"{text}: no CUDA device here (torch {torch.__version__}); use --device cpu")
+    return text
 
 
 def _emit(args, obj: dict, human: str) -> None:

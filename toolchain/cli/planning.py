@@ -8,7 +8,7 @@ from pathlib import Path
 from toolchain.errors import EXIT_OK, InputError
 from toolchain.defaults import CANDIDATES, DDIM_STEPS
 from toolchain.provenance import run_provenance
-from toolchain.cli.common import _emit, _json_default, _positive, common
+from toolchain.cli.common import _emit, _json_default, _positive, common, device
 
 
 # ---- plan --------------------------------------------------------------------------------------------
@@ -343,7 +343,7 @@ def _add_evaluate(sub) -> None:
     e.add_argument("--kappa", type=float, default=None, help="ablation: set kappa at inference (Table III sweep)")
     e.add_argument("--gamma", type=float, default=None, help="ablation: set gamma at inference (Table III sweep)")
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--device", default=None)
+    e.add_argument("--device", type=device, default=None)
     e.add_argument("--out", type=Path, default=None, help="also write evaluation.json and evaluation.md here")
     e.add_argument("--record", type=Path, default=None,
                    help="closed loop: write every rollout (ego, agents, each step's plan, Foxglove views) to RECORD/<planner>/<scenario>.mcap")
@@ -400,7 +400,7 @@ def _add_plan(sub) -> None:
     _deploy_args(pl)
     pl.add_argument("--every", type=_positive(int), default=1, help="plan every k-th frame (default 1)")
     pl.add_argument("--seed", type=int, default=0)
-    pl.add_argument("--device", default=None, help="cpu or cuda")
+    pl.add_argument("--device", type=device, default=None, help="cpu or cuda")
     common(pl)
     pl.set_defaults(func=cmd_plan)
 
@@ -424,6 +424,6 @@ def _add_viz(sub) -> None:
     _planner_args(v)
     _deploy_args(v)
     v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--device", default=None, help="cpu or cuda")
+    v.add_argument("--device", type=device, default=None, help="cpu or cuda")
     common(v)
     v.set_defaults(func=cmd_viz)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from toolchain.cli.planning import _recorded_dataset
 from toolchain.errors import EXIT_OK
-from toolchain.cli.common import _emit, _positive, common
+from toolchain.cli.common import _emit, _positive, common, device
 
 
 # ---- train-teacher -----------------------------------------------------------------------------------
@@ -85,7 +85,7 @@ def _add_train_teacher(sub) -> None:
                                       "paper: D=128, H=8, B=32, for a GPU", "[model] and [train]")
     t.add_argument("--attention", choices=("uniform", "static", "learnable"), default=None,
                    help="ablation (Table IV): the distance-aware attention variant (default: the preset's, learnable)")
-    t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    t.add_argument("--device", type=device, default=None, help="cpu or cuda (default: cuda when present)")
     common(t)
     t.set_defaults(func=cmd_train_teacher)
 
@@ -106,6 +106,6 @@ def _add_distill(sub) -> None:
     d.add_argument("--cache", type=Path, default=None, help="directory of cached teacher targets (default OUT/cache)")
     d.add_argument("--report-scenes", type=int, default=64, help="val scenes for the fidelity report (-1: no report)")
     d.add_argument("--no-ddpm", action="store_true", help="fidelity against the teacher's DDIM-15 only (skip DDPM-1000)")
-    d.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    d.add_argument("--device", type=device, default=None, help="cpu or cuda (default: cuda when present)")
     common(d)
     d.set_defaults(func=cmd_distill)
